@@ -1,0 +1,1 @@
+"""mapvla: episodic memory for frozen vision-language-action policies."""

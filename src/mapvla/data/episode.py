@@ -1,0 +1,79 @@
+"""The in-memory form of one demonstration, whatever file format it came from."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mapvla.envs.base import ACTION_DIM, STATE_DIM
+
+
+class EpisodeError(ValueError):
+    """An episode whose arrays disagree (lengths, shapes, non-finite values)."""
+
+
+@dataclass
+class Episode:
+    """One demonstration: per-frame arrays of equal length ``T``.
+
+    ``states`` is the 8-D robot state (eef position, axis-angle, gripper qpos) observed *before* ``actions``
+    was applied. ``images`` maps camera name (``"agentview"``, ``"wrist"``) to ``(T, H, W, 3)`` uint8, or is
+    ``None`` when the images were not loaded. ``stages`` are the expert's own sub-goal annotations (the
+    ground truth that segmentation and retrieval are measured against), when the source has them.
+    """
+
+    instruction: str
+    states: np.ndarray
+    actions: np.ndarray
+    task_index: int = 0  # index of the instruction in the dataset's task table
+    suite: str | None = None
+    task_id: int | None = None  # the benchmark's own task id (e.g. 0..9 in libero_10)
+    eef_pos: np.ndarray | None = None
+    eef_quat: np.ndarray | None = None
+    gripper_qpos: np.ndarray | None = None
+    images: dict[str, np.ndarray] | None = None
+    stages: np.ndarray | None = None
+    stage_names: list[str] | None = None
+    meta: dict = field(default_factory=dict)
+    episode_index: int = -1
+
+    def __len__(self) -> int:
+        return int(self.states.shape[0])
+
+    def validate(self, where: str = "episode") -> Episode:
+        """Check shapes and finiteness; raise :class:`EpisodeError` naming the field that is wrong."""
+        t = len(self.states) if self.states.ndim >= 1 else -1
+        if self.states.ndim != 2 or self.states.shape[1] != STATE_DIM:
+            raise EpisodeError(f"{where}: states must be (T, {STATE_DIM}), got {self.states.shape}")
+        if self.actions.ndim != 2 or self.actions.shape[1] != ACTION_DIM:
+            raise EpisodeError(f"{where}: actions must be (T, {ACTION_DIM}), got {self.actions.shape}")
+        if t == 0:
+            raise EpisodeError(f"{where}: empty episode (0 frames)")
+        checks: list[tuple[str, np.ndarray | None, tuple]] = [
+            ("actions", self.actions, (ACTION_DIM,)),
+            ("eef_pos", self.eef_pos, (3,)),
+            ("eef_quat", self.eef_quat, (4,)),
+            ("gripper_qpos", self.gripper_qpos, (2,)),
+            ("stages", self.stages, ()),
+        ]
+        for cam, img in (self.images or {}).items():
+            checks.append((f"images[{cam}]", img, img.shape[1:]))
+        for name, arr, tail in checks:
+            if arr is None:
+                continue
+            if len(arr) != t:
+                raise EpisodeError(f"{where}: {name} has {len(arr)} frames but states has {t}")
+            if tuple(arr.shape[1:]) != tuple(tail):
+                raise EpisodeError(f"{where}: {name} has per-frame shape {arr.shape[1:]}, expected {tail}")
+        for name in ("states", "actions", "eef_pos", "eef_quat", "gripper_qpos"):
+            arr = getattr(self, name)
+            if arr is not None and not np.all(np.isfinite(arr)):
+                bad = int(np.argwhere(~np.isfinite(arr))[0][0])
+                raise EpisodeError(f"{where}: {name} has a non-finite value at frame {bad}")
+        if self.stages is not None and self.stage_names is not None and len(self.stages):
+            if self.stages.min() < 0 or self.stages.max() >= len(self.stage_names):
+                raise EpisodeError(
+                    f"{where}: stage annotations out of range 0..{len(self.stage_names) - 1}"
+                )
+        return self

@@ -1,0 +1,149 @@
+"""Memory-augmented action generation: a wrapper that gives any :class:`VLAPolicy` the memory library.
+
+At each policy query (the paper's online loop): (a) observe, (b) retrieve the best-matching window of
+the task's demonstrations within one stage of the current stage, which sets the current stage and gives
+reference actions, (c) run the frozen policy twice in one batched call (base prefix and prefix + V_k,
+the *same* noise for both, so the blend compares prompts rather than random draws), (d) blend the two chunks
+with alpha = softmax(-||A_mem - A_ref||^2, -||A_base - A_ref||^2).
+
+The same wrapper runs the paper's ablation variants (``mode``): ``base`` (the policy alone), ``universal``
+(one prompt for everything), ``task`` (one prompt per task), ``stage`` (retrieved stage prompt, no
+ensembling) and ``mapvla`` (the full method).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from mapvla.envs.base import Observation
+from mapvla.offline.library import MemoryLibrary
+from mapvla.online.ensemble import ensemble
+from mapvla.online.retrieval import RetrievalFeatures, Retriever, pad_window
+from mapvla.policies.base import PrefixEmbedding, VLAPolicy
+
+MODES = ("base", "universal", "task", "stage", "mapvla")
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    mode: str = "mapvla"
+    window: int | None = None  # W; None: the library's setting
+    temperature: float = 1.0  # alpha = softmax(-d / temperature); 1.0 is the paper's formula
+    num_steps: int | None = None  # Euler steps; None: the policy's default
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"unknown mode {self.mode!r}; choose one of {MODES}")
+        if self.temperature <= 0:
+            raise ValueError("temperature must be > 0")
+
+
+class MemoryAugmentedPolicy:
+    """Per-episode state: the current stage and the robot-state history. Call :meth:`reset` per episode."""
+
+    def __init__(self, policy: VLAPolicy, library: MemoryLibrary | None, config: AugmentConfig = AugmentConfig()):
+        self.policy = policy
+        self.library = library
+        self.config = config
+        if config.mode != "base":
+            if library is None:
+                raise ValueError(f"mode {config.mode!r} needs a memory library")
+            library.check_policy(policy.fingerprint())
+            need = {"universal": "universal", "task": "task", "stage": "stage", "mapvla": "stage"}[config.mode]
+            if need not in library.prompts:
+                raise ValueError(f"mode {config.mode!r} needs {need!r} prompts; the library has {sorted(library.prompts)}")
+        self.window = int(config.window or (library.settings.get("window", 10) if library else 10))
+        self.features = RetrievalFeatures.from_dict(library.settings.get("features", {})) if library else None
+        self._retrievers: dict[int, Retriever] = {}
+        self.task_pos: int | None = None
+        self.stage = 0
+        self.history: list[np.ndarray] = []
+        self.generator = torch.Generator().manual_seed(0)
+        self.last_info: dict = {}
+
+    @property
+    def uses_retrieval(self) -> bool:
+        return self.config.mode in ("stage", "mapvla")
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, task: str | int | None = None, seed: int = 0) -> None:
+        """Start an episode of ``task`` (key, instruction or benchmark id; may be None for ``base``)."""
+        self.task_pos = None
+        if self.config.mode != "base":
+            if task is None:
+                raise ValueError(f"mode {self.config.mode!r} needs the task to reset to")
+            self.task_pos = self.library.task_position(task)
+        self.stage = 0
+        self.history = []
+        self.generator = torch.Generator().manual_seed(int(seed))
+        self.last_info = {}
+
+    def observe(self, state: np.ndarray) -> None:
+        """Record the robot state of a step executed without a policy query (keeps the retrieval window dense)."""
+        self.history.append(np.asarray(state, dtype=np.float32))
+
+    def retriever(self) -> Retriever:
+        pos = self.task_pos
+        if pos not in self._retrievers:
+            t = self.library.tasks[pos]
+            self._retrievers[pos] = Retriever(t.states, t.labels, window=self.window, features=self.features)
+        return self._retrievers[pos]
+
+    # ------------------------------------------------------------------ one query
+    @torch.no_grad()
+    def act(self, observation: Observation) -> np.ndarray:
+        """Append the observation's state to the history and return an action chunk (H, action_dim)."""
+        self.history.append(np.asarray(observation.state, dtype=np.float32))
+        mode = self.config.mode
+        info: dict = {"mode": mode}
+        t0 = time.perf_counter()
+        ref = None
+        if self.uses_retrieval:
+            r = self.retriever()
+            win = pad_window(np.stack(self.history[-self.window :]), self.window)
+            i, j, stage, dist = r.query(win, self.stage)
+            info.update(prev_stage=self.stage, stage=int(stage), demo=int(i), index=int(j), distance=float(dist))
+            self.stage = int(stage)
+            ref = self.library.tasks[self.task_pos]
+            ref = _reference_actions(ref.actions[i], j, self.policy.action_horizon)
+        info["retrieval_ms"] = (time.perf_counter() - t0) * 1e3
+
+        t1 = time.perf_counter()
+        pol = self.policy
+        inp = pol.prepare([observation])
+        base = pol.embed_prefix(inp)
+        noise = torch.randn((1, pol.action_horizon, pol.action_dim), generator=self.generator).to(pol.device)
+        steps = self.config.num_steps
+        if mode == "base":
+            chunk = pol.sample_actions(base, inp, noise, steps)[0]
+        elif mode in ("universal", "task", "stage"):
+            v = self.library.prompt(mode, self.task_pos, self.stage if mode == "stage" else 0).to(pol.device)
+            chunk = pol.sample_actions(base.add(v), inp, noise, steps)[0]
+        else:
+            v = self.library.prompt("stage", self.task_pos, self.stage).to(pol.device)
+            both = PrefixEmbedding(
+                torch.cat([base.tokens, base.tokens + v.to(base.tokens.dtype)]), torch.cat([base.mask, base.mask])
+            )
+            out = pol.sample_actions(both, inp.repeat(2), noise.repeat(2, 1, 1), steps).cpu().numpy()
+            a_base, a_mem = out[0], out[1]
+            chunk, alpha = ensemble(a_mem, a_base, ref, temperature=self.config.temperature)
+            info.update(
+                alpha=float(alpha),
+                d_mem=float(np.sum((a_mem - ref) ** 2)),
+                d_base=float(np.sum((a_base - ref) ** 2)),
+            )
+        info["policy_ms"] = (time.perf_counter() - t1) * 1e3
+        self.last_info = info
+        if isinstance(chunk, torch.Tensor):
+            chunk = chunk.cpu().numpy()
+        return np.asarray(chunk, dtype=np.float32)
+
+
+def _reference_actions(actions: np.ndarray, j: int, horizon: int) -> np.ndarray:
+    """Demo actions [j, j + H - 1], padded by repeating the demo's last action."""
+    idx = np.minimum(np.arange(j, j + horizon), len(actions) - 1)
+    return np.asarray(actions[idx], dtype=np.float32)
