@@ -1,6 +1,6 @@
 """Render one libero_10 frame clean and under each test-time perturbation, as a labelled grid.
 
-    .venv/bin/python scripts/perturbation_grid.py [--task 0] [--init-state 0] [--out results/perturbations_grid.png]
+    .venv/bin/python scripts/perturbation_grid.py [--task 0] [--init-state 0] [--out PNG]
 
 Columns: clean, smudge, defocus, gray_table, cold, warm (default strengths); rows: agentview, wrist. Each
 frame is what the policy receives right after ``reset`` (the wait steps included), shown at ``--zoom`` times
@@ -42,7 +42,7 @@ def render_frames(task: int, init_state: int, image_size: int, seed: int) -> tup
 def make_grid(frames: dict, title: str, zoom: int = 2, cameras=("agentview", "wrist")) -> Image.Image:
     names = list(frames)
     size = next(iter(frames.values()))[cameras[0]].shape[0] * zoom
-    pad, head, side, top = 6, 30, 86, 34
+    pad, head, side, top = 6, 30, 100, 34
     width = side + len(names) * (size + pad) + pad
     height = top + head + len(cameras) * (size + pad) + pad
     canvas = Image.new("RGB", (width, height), (255, 255, 255))

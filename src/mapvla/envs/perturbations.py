@@ -37,10 +37,16 @@ import numpy as np
 #: Image width (pixels) that the pixel-length parameters refer to; they scale linearly with the width.
 REFERENCE_WIDTH = 128
 
-#: Body names of the table (or desk) in LIBERO's scenes: kitchen and tabletop scenes ``table``, living room
-#: ``living_room_table`` / ``living_room_table_col`` (the visual mesh is in the latter), study ``study_table``,
-#: coffee-table scenes ``coffee_table``. Floor scenes have no table.
-TABLE_BODIES: tuple[str, ...] = ("table", "living_room_table", "living_room_table_col", "study_table", "coffee_table")
+#: Body names of the table (or desk) in LIBERO's scenes: kitchen and tabletop scenes ``table``, living
+#: room ``living_room_table`` / ``living_room_table_col`` (the visual mesh is in the latter), study
+#: ``study_table``, coffee-table scenes ``coffee_table``. Floor scenes have no table.
+TABLE_BODIES: tuple[str, ...] = (
+    "table",
+    "living_room_table",
+    "living_room_table_col",
+    "study_table",
+    "coffee_table",
+)
 
 #: Rec. 709 luma weights: used to keep brightness when a colour is tinted or a texture is made gray.
 LUMA = np.array([0.2126, 0.7152, 0.0722])
@@ -79,7 +85,9 @@ class NoPerturbation(Perturbation):
 # --------------------------------------------------------------------------------------- image helpers
 def _check_image(camera: str, img: np.ndarray) -> None:
     if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-        raise ValueError(f"camera {camera!r}: expected an HxWx3 uint8 image, got shape {img.shape} {img.dtype}")
+        raise ValueError(
+            f"camera {camera!r}: expected an HxWx3 uint8 image, got shape {img.shape} {img.dtype}"
+        )
 
 
 def _scaled(length_px: float, width: int) -> float:
@@ -102,8 +110,7 @@ def gaussian_blur(img: np.ndarray, sigma: float) -> np.ndarray:
     """Gaussian blur of an HxWxC float image (separable, truncated at 3 sigma, edges reflected)."""
     if sigma <= 0:
         return img
-    g = gaussian_kernel(sigma)[gaussian_kernel(sigma).shape[0] // 2]
-    g = g / g.sum()
+    g = _gaussian_1d(sigma)
     return _convolve(_convolve(img, g[None, :]), g[:, None])
 
 
@@ -116,6 +123,8 @@ def disk_kernel(radius: float, supersample: int = 8) -> np.ndarray:
     ys = (np.arange(-r, r + 1)[:, None] + offsets[None, :]).reshape(-1)
     inside = (ys[:, None] ** 2 + ys[None, :] ** 2) <= radius**2
     k = inside.reshape(2 * r + 1, supersample, 2 * r + 1, supersample).mean(axis=(1, 3))
+    while k.shape[0] > 1 and not k[0].any():  # the circle can miss the outer ring of pixels
+        k = k[1:-1, 1:-1]
     return k / k.sum()
 
 
@@ -123,11 +132,14 @@ def gaussian_kernel(sigma: float) -> np.ndarray:
     """Normalised 2-D Gaussian kernel (truncated at 3 sigma)."""
     if sigma <= 0:
         return np.ones((1, 1))
+    g = _gaussian_1d(sigma)
+    return np.outer(g, g)
+
+
+def _gaussian_1d(sigma: float) -> np.ndarray:
     r = max(1, int(np.ceil(3 * sigma)))
-    x = np.arange(-r, r + 1)
-    g = np.exp(-0.5 * (x / sigma) ** 2)
-    k = np.outer(g, g)
-    return k / k.sum()
+    g = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
+    return g / g.sum()
 
 
 def _to_uint8(img: np.ndarray) -> np.ndarray:
@@ -161,16 +173,20 @@ class Smudge(Perturbation):
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.strength <= 1.0:
-            raise ValueError(f"Smudge.strength is the blotch opacity and must lie in [0, 1], got {self.strength}")
+            raise ValueError(
+                f"Smudge.strength is the blotch opacity and must lie in [0, 1], got {self.strength}"
+            )
         lo, hi = self.num_blotches
         if not 0 <= lo <= hi:
-            raise ValueError(f"Smudge.num_blotches must be a range (lo <= hi, lo >= 0), got {self.num_blotches}")
+            raise ValueError(
+                f"Smudge.num_blotches must be a range (lo <= hi, lo >= 0), got {self.num_blotches}"
+            )
         if not 0 < self.radius[0] <= self.radius[1]:
             raise ValueError(f"Smudge.radius must be a range of positive fractions, got {self.radius}")
         if not 0 < self.softness <= 1 or not 0 <= self.haze <= 1 or self.blur < 0:
             raise ValueError(
-                f"Smudge: softness must lie in (0, 1], haze in [0, 1], blur >= 0; got softness={self.softness}, "
-                f"haze={self.haze}, blur={self.blur}"
+                "Smudge: softness must lie in (0, 1], haze in [0, 1], blur >= 0; "
+                f"got softness={self.softness}, haze={self.haze}, blur={self.blur}"
             )
 
     def on_reset(self, env: Any, rng: np.random.Generator) -> None:
@@ -222,11 +238,16 @@ class Smudge(Perturbation):
             c, s = np.cos(b["angle"]), np.sin(b["angle"])
             u, v = (c * dx + s * dy) / b["radii"][0], (-s * dx + c * dy) / b["radii"][1]
             theta = np.arctan2(v, u)
-            wobble = 1 + sum(a * np.cos(k * theta + p) for k, a, p in zip((2, 3, 4), b["wobble"], b["phase"], strict=True))
+            wobble = 1 + sum(
+                a * np.cos(k * theta + p) for k, a, p in zip((2, 3, 4), b["wobble"], b["phase"], strict=True)
+            )
             d = np.hypot(u, v) / wobble  # 1 on the outline
             t = np.clip((1 - d) / self.softness, 0, 1)
             profile = t * t * (3 - 2 * t)  # smoothstep: soft edge
-            waves = sum(np.cos(2 * np.pi * (f[0] * x + f[1] * y) + p) for f, p in zip(b["freq"], b["wave_phase"], strict=True))
+            waves = sum(
+                np.cos(2 * np.pi * (f[0] * x + f[1] * y) + p)
+                for f, p in zip(b["freq"], b["wave_phase"], strict=True)
+            )
             mottle = 0.8 + 0.2 * (waves / 3)
             a = np.clip(self.strength * b["opacity"] * profile * mottle, 0, 1)
             transmit *= 1 - a
@@ -271,7 +292,9 @@ class Defocus(Perturbation):
 
     def __post_init__(self) -> None:
         if self.strength < 0:
-            raise ValueError(f"Defocus.strength is a blur radius in pixels and must be >= 0, got {self.strength}")
+            raise ValueError(
+                f"Defocus.strength is a blur radius in pixels and must be >= 0, got {self.strength}"
+            )
         if self.kernel not in ("disk", "gaussian"):
             raise ValueError(f"Defocus.kernel must be 'disk' or 'gaussian', got {self.kernel!r}")
 
@@ -300,7 +323,9 @@ class Defocus(Perturbation):
 def _sim_of(env: Any, who: str):
     sim = getattr(env, "sim", None)
     if sim is None:
-        raise PerturbationError(f"{who} changes the MuJoCo scene and needs an environment with a simulator (env.sim)")
+        raise PerturbationError(
+            f"{who} changes the MuJoCo scene and needs an environment with a simulator (env.sim)"
+        )
     return sim
 
 
@@ -383,7 +408,8 @@ class GrayTable(Perturbation):
         if not geoms:
             where = f"{getattr(env, 'suite', '?')} task {getattr(env, 'task_id', '?')}"
             raise PerturbationError(
-                f"gray_table: no table in the scene of {where} (looked for visual geoms of bodies {TABLE_BODIES})"
+                f"gray_table: no table in the scene of {where} "
+                f"(looked for the visual geoms of the bodies {TABLE_BODIES})"
             )
         rgb_role = int(mujoco.mjtTextureRole.mjTEXROLE_RGB)
         textures: set[int] = set()
@@ -409,7 +435,7 @@ class GrayTable(Perturbation):
 #: Light colours at full strength (luminance normalised to 1 when applied): a bluish light, as from a
 #: high-colour-temperature (overcast sky, about 12000 K) source, and a yellowish one, as from a
 #: low-colour-temperature (tungsten, about 2700 K) source.
-COLD_TINT = (0.64, 0.76, 1.0)
+COLD_TINT = (0.52, 0.68, 1.0)
 WARM_TINT = (1.0, 0.72, 0.42)
 
 

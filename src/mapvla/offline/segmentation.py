@@ -33,9 +33,7 @@ def check_trajectory(x, where: str = "states", *, min_len: int = 1) -> np.ndarra
     """Return ``x`` as a C-contiguous float64 ``(T, D)`` array; raise ``ValueError`` naming ``where`` when it
     is not 2-D, has fewer than ``min_len`` rows or no columns, or holds NaN/inf."""
     arr = np.asarray(x)
-    if arr.dtype == object or not (
-        np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.bool_)
-    ):
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.bool_)):
         raise ValueError(f"{where}: expected a numeric array, got dtype {arr.dtype}")
     if arr.ndim != 2:
         raise ValueError(f"{where}: expected a 2-D (T, D) array, got shape {arr.shape}")
@@ -52,7 +50,7 @@ def check_trajectory(x, where: str = "states", *, min_len: int = 1) -> np.ndarra
 
 
 def check_demos(demos, where: str = "demos", *, min_len: int = 1) -> list[np.ndarray]:
-    """Check a task's list of demonstrations: non-empty, each a finite ``(T_i, D)`` array, one ``D`` for all."""
+    """Check a task's demonstrations: a non-empty list of finite ``(T_i, D)`` arrays with one ``D``."""
     if isinstance(demos, np.ndarray) and demos.ndim == 2:
         raise ValueError(f"{where}: expected a list of (T, D) arrays, got one array of shape {demos.shape}")
     demos = list(demos)
@@ -144,8 +142,11 @@ class StateFeatures:
         leave the group out."""
         cols: list[int] = []
         scales: list[float] = []
-        for group, scale in ((POSITION_COLUMNS, position), (ORIENTATION_COLUMNS, orientation),
-                             (GRIPPER_COLUMNS, gripper)):
+        for group, scale in (
+            (POSITION_COLUMNS, position),
+            (ORIENTATION_COLUMNS, orientation),
+            (GRIPPER_COLUMNS, gripper),
+        ):
             s = float(scale)
             if not math.isfinite(s) or s < 0:
                 raise ValueError(f"StateFeatures.from_groups: scales must be finite and >= 0, got {scale!r}")
@@ -456,9 +457,11 @@ def segment_task(
         raise ValueError(f"segment_task: force_gripper must be a bool, got {force_gripper!r}")
     afeat = features if align_features is None else align_features
     feats = [features.apply(d, f"segment_task: demos_states[{i}]") for i, d in enumerate(demos)]
-    afeats = feats if align_features is None else [
-        afeat.apply(d, f"segment_task: demos_states[{i}]") for i, d in enumerate(demos)
-    ]
+    afeats = (
+        feats
+        if align_features is None
+        else [afeat.apply(d, f"segment_task: demos_states[{i}]") for i, d in enumerate(demos)]
+    )
     if reference is None:
         ref = select_reference(afeats, rule=rule, band=band)
     else:
@@ -608,7 +611,9 @@ def stage_agreement(true_stages, labels, *, reference: int | None = None) -> Sta
         raise ValueError(f"stage_agreement: {len(true)} annotated demonstrations but {len(lab)} labelled")
     for i, (t, s) in enumerate(zip(true, lab, strict=True)):
         if len(t) != len(s):
-            raise ValueError(f"stage_agreement: demonstration {i} has {len(t)} annotations but {len(s)} labels")
+            raise ValueError(
+                f"stage_agreement: demonstration {i} has {len(t)} annotations but {len(s)} labels"
+            )
     mapping = _majority_map(lab, true)
     if reference is not None:
         if not 0 <= int(reference) < len(lab):

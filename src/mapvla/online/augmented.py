@@ -22,7 +22,8 @@ import torch
 from mapvla.envs.base import Observation
 from mapvla.offline.library import MemoryLibrary
 from mapvla.online.ensemble import ensemble
-from mapvla.online.retrieval import RetrievalFeatures, Retriever, pad_window
+from mapvla.offline.segmentation import StateFeatures
+from mapvla.online.retrieval import DEFAULT_RETRIEVAL_FEATURES, Retriever, pad_window
 from mapvla.policies.base import PrefixEmbedding, VLAPolicy
 
 MODES = ("base", "universal", "task", "stage", "mapvla")
@@ -57,7 +58,8 @@ class MemoryAugmentedPolicy:
             if need not in library.prompts:
                 raise ValueError(f"mode {config.mode!r} needs {need!r} prompts; the library has {sorted(library.prompts)}")
         self.window = int(config.window or (library.settings.get("window", 10) if library else 10))
-        self.features = RetrievalFeatures.from_dict(library.settings.get("features", {})) if library else None
+        feats = library.settings.get("retrieval_features") if library else None
+        self.features = StateFeatures.from_dict(feats) if feats else DEFAULT_RETRIEVAL_FEATURES
         self._retrievers: dict[int, Retriever] = {}
         self.task_pos: int | None = None
         self.stage = 0
@@ -90,7 +92,9 @@ class MemoryAugmentedPolicy:
         pos = self.task_pos
         if pos not in self._retrievers:
             t = self.library.tasks[pos]
-            self._retrievers[pos] = Retriever(t.states, t.labels, window=self.window, features=self.features)
+            self._retrievers[pos] = Retriever(
+                t.states, t.labels, window=self.window, features=self.features, demo_actions=t.actions
+            )
         return self._retrievers[pos]
 
     # ------------------------------------------------------------------ one query
@@ -108,8 +112,7 @@ class MemoryAugmentedPolicy:
             i, j, stage, dist = r.query(win, self.stage)
             info.update(prev_stage=self.stage, stage=int(stage), demo=int(i), index=int(j), distance=float(dist))
             self.stage = int(stage)
-            ref = self.library.tasks[self.task_pos]
-            ref = _reference_actions(ref.actions[i], j, self.policy.action_horizon)
+            ref = r.reference_actions(i, j, self.policy.action_horizon)
         info["retrieval_ms"] = (time.perf_counter() - t0) * 1e3
 
         t1 = time.perf_counter()
@@ -141,9 +144,3 @@ class MemoryAugmentedPolicy:
         if isinstance(chunk, torch.Tensor):
             chunk = chunk.cpu().numpy()
         return np.asarray(chunk, dtype=np.float32)
-
-
-def _reference_actions(actions: np.ndarray, j: int, horizon: int) -> np.ndarray:
-    """Demo actions [j, j + H - 1], padded by repeating the demo's last action."""
-    idx = np.minimum(np.arange(j, j + horizon), len(actions) - 1)
-    return np.asarray(actions[idx], dtype=np.float32)

@@ -21,7 +21,9 @@ import numpy as np
 def _as_chunks(x, name: str) -> np.ndarray:
     arr = np.asarray(x, dtype=np.float64)
     if arr.ndim not in (2, 3):
-        raise ValueError(f"ensemble: {name} must be an (H, A) chunk or a (B, H, A) batch, got shape {arr.shape}")
+        raise ValueError(
+            f"ensemble: {name} must be an (H, A) chunk or a (B, H, A) batch, got shape {arr.shape}"
+        )
     if 0 in arr.shape:
         raise ValueError(f"ensemble: {name} is empty (shape {arr.shape})")
     if not np.all(np.isfinite(arr)):
@@ -44,9 +46,10 @@ def chunk_sq_distance(a, b) -> np.ndarray:
 
 def _logit(a_mem: np.ndarray, a_base: np.ndarray, a_ref: np.ndarray, temperature: float) -> np.ndarray:
     """``(d_base - d_mem) / T`` per chunk, robust to squared distances that overflow float64."""
-    d_mem = chunk_sq_distance(a_mem, a_ref)
-    d_base = chunk_sq_distance(a_base, a_ref)
-    diff = np.asarray(d_base - d_mem, dtype=np.float64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        d_mem = chunk_sq_distance(a_mem, a_ref)
+        d_base = chunk_sq_distance(a_base, a_ref)
+        diff = np.asarray(d_base - d_mem, dtype=np.float64)
     bad = ~np.isfinite(diff)
     if np.any(bad):  # squares overflowed: redo those chunks with everything divided by their largest value
         ref = np.broadcast_to(a_ref, a_mem.shape)
@@ -54,9 +57,10 @@ def _logit(a_mem: np.ndarray, a_base: np.ndarray, a_ref: np.ndarray, temperature
         flat = np.reshape(bad, -1)
         fixed = np.reshape(diff, -1).copy()
         for k in np.flatnonzero(flat):
-            s = max(np.abs(m[k]).max(), np.abs(b[k]).max(), np.abs(r[k]).max())
+            s = float(max(np.abs(m[k]).max(), np.abs(b[k]).max(), np.abs(r[k]).max()))
             dd = float(chunk_sq_distance(b[k] / s, r[k] / s) - chunk_sq_distance(m[k] / s, r[k] / s))
-            fixed[k] = 0.0 if dd == 0.0 else dd * (s * s)  # s * s may be inf: the logistic saturates
+            # dd * s^2, which may be +-inf: the logistic then saturates to exactly 0 or 1
+            fixed[k] = 0.0 if dd == 0.0 else math.copysign(math.inf, dd) if s * s == math.inf else dd * s * s
         diff = np.reshape(fixed, diff.shape)
     with np.errstate(over="ignore"):
         return diff / temperature
@@ -76,8 +80,10 @@ def ensemble(a_mem, a_base, a_ref, temperature: float = 1.0) -> tuple[np.ndarray
     if m.shape != b.shape:
         raise ValueError(f"ensemble: a_mem has shape {m.shape} but a_base has shape {b.shape}")
     if r.shape != m.shape and not (m.ndim == 3 and r.shape == m.shape[1:]):
-        raise ValueError(f"ensemble: a_ref has shape {r.shape}, expected {m.shape}"
-                         + (f" or {m.shape[1:]}" if m.ndim == 3 else ""))
+        raise ValueError(
+            f"ensemble: a_ref has shape {r.shape}, expected {m.shape}"
+            + (f" or {m.shape[1:]}" if m.ndim == 3 else "")
+        )
     if isinstance(temperature, bool) or not isinstance(temperature, numbers.Real):
         raise ValueError(f"ensemble: temperature must be a real number, got {temperature!r}")
     t = float(temperature)

@@ -81,7 +81,9 @@ def _check_task(demo_states, demo_labels, where: str, dim: int | None = None):
         for i, d in enumerate(demo_states):
             shape = np.shape(d)
             if len(shape) == 2 and shape[1] != dim:
-                raise ValueError(f"{where}: demo_states[{i}] has {shape[1]} state columns but the window has {dim}")
+                raise ValueError(
+                    f"{where}: demo_states[{i}] has {shape[1]} state columns but the window has {dim}"
+                )
     demos = check_demos(demo_states, f"{where}: demo_states")
     if isinstance(demo_labels, np.ndarray) and demo_labels.ndim == 1 and len(demos) == 1:
         demo_labels = [demo_labels]
@@ -92,7 +94,9 @@ def _check_task(demo_states, demo_labels, where: str, dim: int | None = None):
     for i, (lab, d) in enumerate(zip(labels, demos, strict=True)):
         arr = check_index_array(lab, f"{where}: demo_labels[{i}]")
         if len(arr) != len(d):
-            raise ValueError(f"{where}: demo_labels[{i}] has {len(arr)} labels but demo_states[{i}] has {len(d)} steps")
+            raise ValueError(
+                f"{where}: demo_labels[{i}] has {len(arr)} labels but demo_states[{i}] has {len(d)} steps"
+            )
         out.append(arr)
     return demos, out
 
@@ -159,12 +163,13 @@ class _Block:
 
     ``states_t`` is ``(d, L)``: the centred feature rows of every run of consecutive candidates of one
     demonstration (with the ``W - 1`` rows before the run's first candidate), runs one after another. The
-    candidate whose window starts at strip row ``p`` ends at strip row ``p + W - 1``; ``norms[p]`` is its
-    window's squared norm, inf where ``p`` starts no candidate; ``cand[p]`` its global candidate number.
+    candidate whose window starts at strip row ``p`` ends at strip row ``p + W - 1``; ``half_norms[p]`` is
+    half its window's squared norm, inf where ``p`` starts no candidate; ``cand[p]`` its global candidate
+    number (-1 where none).
     """
 
     states_t: np.ndarray
-    norms: np.ndarray
+    half_norms: np.ndarray
     cand: np.ndarray
     max_norm: float
 
@@ -262,7 +267,7 @@ class Retriever:
         n_pos = len(rows_all) - w + 1
         return _Block(
             states_t=np.ascontiguousarray(self._centred[rows_all].T),
-            norms=np.ascontiguousarray(norms_all[:n_pos]),
+            half_norms=np.ascontiguousarray(0.5 * norms_all[:n_pos]),
             cand=np.concatenate(cand)[:n_pos],
             max_norm=float(self._win_norm[sel].max()),
         )
@@ -289,17 +294,21 @@ class Retriever:
         q = self.features.apply(win, "Retriever.query: window")
         qc = q - self._mean
         prod = qc @ block.states_t  # (W, L): row r holds q_r . s for every strip row
-        n_pos = len(block.norms)
-        acc = prod[0, :n_pos].copy()
-        for r in range(1, w):
-            acc += prod[r, r : r + n_pos]
-        # score = |x|^2 - 2 x.q (+ |q|^2, constant); inf where no candidate starts
-        acc *= -2.0
-        acc += block.norms
-        best = float(acc.min())
+        n_pos = len(block.half_norms)
+        # x.q of the window starting at p is sum_r prod[r, p + r]: a view whose rows step by L + 1
+        diag = np.lib.stride_tricks.as_strided(
+            prod,
+            shape=(w, n_pos),
+            strides=(prod.strides[0] + prod.strides[1], prod.strides[1]),
+            writeable=False,
+        )
+        score = np.add.reduce(diag, axis=0)
+        # score = x.q - |x|^2 / 2 = (|q|^2 - |x - q|^2) / 2, -inf where no candidate starts: largest wins
+        score -= block.half_norms
+        best = float(score.max())
         qn = float(np.einsum("ij,ij->", qc, qc))
-        margin = 8.0 * (w * qc.shape[1] + 4) * _EPS * (block.max_norm + qn)
-        close = block.cand[np.flatnonzero(acc <= best + margin)]
+        margin = 4.0 * (w * qc.shape[1] + 4) * _EPS * (block.max_norm + qn)
+        close = block.cand[np.flatnonzero(score >= best - margin)]
         close.sort()
         rows = self._cand_row[close][:, None] + np.arange(w)[None, :]
         dist = _exact_distances(self._padded[rows].reshape(len(close), -1), q.reshape(-1))
@@ -385,8 +394,10 @@ def stage_retrieval_accuracy(
     truth = None
     lut = None
     if true_stages is not None:
-        truth = [check_index_array(t, f"stage_retrieval_accuracy: true_stages[{i}]") for i, t in
-                 enumerate(true_stages)]
+        truth = [
+            check_index_array(t, f"stage_retrieval_accuracy: true_stages[{i}]")
+            for i, t in enumerate(true_stages)
+        ]
         if len(truth) != len(demos):
             raise ValueError(
                 f"stage_retrieval_accuracy: {len(truth)} annotation arrays for {len(demos)} demonstrations"
@@ -394,7 +405,8 @@ def stage_retrieval_accuracy(
         for i, (t, d) in enumerate(zip(truth, demos, strict=True)):
             if len(t) != len(d):
                 raise ValueError(
-                    f"stage_retrieval_accuracy: true_stages[{i}] has {len(t)} entries but demo {i} has {len(d)}"
+                    f"stage_retrieval_accuracy: true_stages[{i}] has {len(t)} entries but demo {i} "
+                    f"has {len(d)}"
                 )
         src = range(len(demos)) if reference is None else [int(reference)]
         lab_src = np.concatenate([labels[i] for i in src])

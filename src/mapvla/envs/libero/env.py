@@ -126,6 +126,7 @@ class LiberoConfig:
     num_wait_steps: int = 10
     max_steps: int | None = None  # None: the suite's usual limit
     msaa: bool = False  # multi-sample anti-aliasing: 3x slower software rendering, barely visible at 128 px
+    reflections: bool = False  # the mirror pass of reflective materials: ~30% of a software render
     render_threads: int | None = 1  # llvmpipe threads per process (one per worker process is fastest overall)
 
     def resolved_max_steps(self) -> int:
@@ -304,8 +305,15 @@ class LiberoEnv:
         return replace(self.config, **changes)
 
     def _prepare_model(self) -> None:
+        """Rendering settings; re-applied after every reset (a hard reset rebuilds the model and context)."""
         if not self.config.msaa:
             self.sim.model.vis.quality.offsamples = 0
+        if not self.config.reflections:
+            import mujoco
+
+            ctx = getattr(self.sim, "_render_context_offscreen", None)
+            if ctx is not None:
+                ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
 
     def _refresh_raw(self) -> None:
         self.raw_obs = self._env.env._get_observations(force_update=True)

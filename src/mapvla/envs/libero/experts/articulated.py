@@ -41,8 +41,11 @@ def eef_mat(env: LiberoEnv) -> np.ndarray:
 
 
 def body_mat(env: LiberoEnv, name: str) -> np.ndarray:
+    """Orientation of a MuJoCo body, or of an object (its ``<name>_main`` body)."""
     sim = env.sim
-    return np.asarray(sim.data.body_xmat[sim.model.body_name2id(name)], dtype=np.float64).reshape(3, 3).copy()
+    names = sim.model.body_names
+    body = name if name in names else f"{name}_main"
+    return np.asarray(sim.data.body_xmat[sim.model.body_name2id(body)], dtype=np.float64).reshape(3, 3).copy()
 
 
 def down_mat(finger_angle: float) -> np.ndarray:
@@ -214,6 +217,221 @@ class Hold(Primitive):
         a = np.zeros(7)
         a[6] = self.gripper
         return a
+
+
+def geom_pos(env: LiberoEnv, name: str) -> Vec:
+    sim = env.sim
+    return np.asarray(sim.data.geom_xpos[sim.model.geom_name2id(name)], dtype=np.float64).copy()
+
+
+def local_point(env: LiberoEnv, body: str, offset: Vec) -> Vec:
+    """World position of a point given in a body's frame."""
+    return body_pos(env, body) + body_mat(env, body) @ np.asarray(offset, dtype=np.float64)
+
+
+# --------------------------------------------------------------------------- skills
+
+
+def turn_knob(
+    rng: np.random.Generator,
+    *,
+    joint: str,
+    body: str,
+    grip_geom: str,
+    goal: float,
+    name: str,
+    grasp_z: float,
+) -> Stage:
+    """Grasp a knob's grip from above, twist it about its vertical axis until ``joint`` reaches ``goal``."""
+    speed = rng.uniform(0.7, 1.0)
+    hover = rng.uniform(0.06, 0.10)
+    off = np.concatenate([rng.uniform(-0.004, 0.004, 2), [grasp_z + rng.uniform(-0.003, 0.003)]])
+    approach = np.concatenate([rng.uniform(-0.02, 0.02, 2), [0.0]])
+
+    def grip(env):
+        return geom_pos(env, grip_geom) * [1, 1, 0] + off
+
+    def heading(env):
+        return yaw_of(body_mat(env, body))
+
+    return Stage(
+        name,
+        [
+            MovePose(lambda e: grip(e) + approach + [0, 0, hover], heading, OPEN, max_speed=speed, tol=0.012),
+            MovePose(grip, heading, OPEN, max_speed=0.5 * speed, tol=0.005, max_steps=60),
+            Gripper(CLOSE, steps=int(rng.integers(10, 14))),
+            Twist(joint, lambda e: body_pos(e, body), goal=goal, lead=rng.uniform(0.3, 0.45), max_steps=90),
+            Gripper(OPEN, steps=int(rng.integers(6, 10))),
+            MovePose(
+                lambda e: eef_pos(e) + [0, 0, rng.uniform(0.06, 0.1)],
+                finger_angle,
+                OPEN,
+                max_speed=speed,
+                tol=0.02,
+                max_steps=40,
+            ),
+        ],
+    )
+
+
+def grasp_handle(
+    rng: np.random.Generator,
+    *,
+    obj: str,
+    handle: Vec,
+    name: str,
+    lift: float = 0.12,
+    jitter: float = 0.003,
+) -> Stage:
+    """Grasp ``obj`` by a handle: ``handle`` is the grasp point in the object's frame; the fingers close along
+    the object's local x axis (across a handle that lies in its local y-z plane)."""
+    speed = rng.uniform(0.7, 1.0)
+    hover = rng.uniform(0.07, 0.11)
+    point = np.asarray(handle, dtype=np.float64) + [0.0, rng.uniform(-jitter, jitter), rng.uniform(-jitter, jitter)]
+    approach = np.concatenate([rng.uniform(-0.015, 0.015, 2), [0.0]])
+    lift_z = lift + rng.uniform(-0.01, 0.03)
+
+    def at(env):
+        return local_point(env, obj, point)
+
+    def heading(env):
+        return yaw_of(body_mat(env, obj))
+
+    return Stage(
+        name,
+        [
+            MovePose(lambda e: at(e) + approach + [0, 0, hover], heading, OPEN, max_speed=speed, tol=0.012),
+            MovePose(at, heading, OPEN, max_speed=0.5 * speed, tol=0.006, max_steps=70),
+            Gripper(CLOSE, steps=int(rng.integers(10, 14))),
+            MovePose(
+                lambda e: eef_pos(e) + [0, 0, lift_z], finger_angle, CLOSE, max_speed=speed, tol=0.02, max_steps=50
+            ),
+        ],
+    )
+
+
+def place_held(
+    rng: np.random.Generator,
+    *,
+    obj: str,
+    target: Target,
+    release: float,
+    name: str,
+    carry: float = 0.12,
+) -> Stage:
+    """Carry a grasped ``obj`` so that its body origin comes to ``target`` + ``release`` (height), open, retreat.
+
+    The grasp offset (object origin relative to the gripper) is measured when the stage starts.
+    """
+    speed = rng.uniform(0.7, 1.0)
+    carry_z = carry + rng.uniform(-0.01, 0.03)
+    rel = release + rng.uniform(0.0, 0.01)
+    memo: dict[str, Vec] = {}
+
+    def offset(env):
+        if "off" not in memo:
+            memo["off"] = body_pos(env, obj) - eef_pos(env)
+            memo["target"] = np.asarray(target(env), dtype=np.float64)
+        return memo["off"]
+
+    def above(env):
+        off = offset(env)
+        return memo["target"] - off + [0, 0, carry_z + rel]
+
+    def lowered(env):
+        off = offset(env)
+        return memo["target"] - off + [0, 0, rel]
+
+    def retreat(env):
+        return eef_pos(env) + [0, 0, rng.uniform(0.06, 0.1)]
+
+    return Stage(
+        name,
+        [
+            MovePose(above, finger_angle, CLOSE, max_speed=speed, tol=0.015),
+            MovePose(lowered, finger_angle, CLOSE, max_speed=0.5 * speed, tol=0.008, max_steps=70),
+            Gripper(OPEN, steps=int(rng.integers(8, 12))),
+            MovePose(retreat, finger_angle, OPEN, max_speed=speed, tol=0.02, max_steps=40),
+        ],
+    )
+
+
+# --------------------------------------------------------------------------- task experts
+
+STOVE_ON = 0.5  # FlatStove.turn_on: joint >= 0.5 rad
+MOKA_HANDLE = (0.0, 0.068, 0.04)  # grasp point on a moka pot's handle, in the pot's frame
+
+
+@register
+class StoveOnMokaPot(ScriptedExpert):
+    """Task 2: turn on the stove (twist its knob past 0.5 rad) and put the moka pot on it."""
+
+    task_id = 2
+
+    def plan(self, env, rng: np.random.Generator) -> list[Stage]:
+        def cook(env):
+            return site_pos(env, "flat_stove_1_cook_region") + np.concatenate([rng.uniform(-0.015, 0.015, 2), [0.0]])
+
+        burner_top = 0.025  # burner plate top above the cook region site
+        return [
+            turn_knob(
+                rng,
+                joint="flat_stove_1_button",
+                body="flat_stove_1_button",
+                grip_geom="flat_stove_1_g19",
+                goal=rng.uniform(0.75, 1.0),
+                name="turn on stove",
+                grasp_z=0.94,
+            ),
+            grasp_handle(rng, obj="moka_pot_1", handle=MOKA_HANDLE, name="grasp moka pot"),
+            place_held(
+                rng, obj="moka_pot_1", target=cook, release=burner_top + 0.066 + 0.012, name="place moka pot on stove"
+            ),
+        ]
+
+
+@register
+class BothMokaPotsOnStove(ScriptedExpert):
+    """Task 8: put both moka pots on the stove (which must be on: all evaluation init states start with the
+    knob already past 0.5 rad, so the knob is turned only if it starts below that).
+
+    The pots go side by side on the 15 cm cook region, offset diagonally so that the hand lowering the second
+    pot clears the first one's lid and handle.
+    """
+
+    task_id = 8
+
+    def plan(self, env, rng: np.random.Generator) -> list[Stage]:
+        jit = rng.uniform(-0.008, 0.008, 4)
+        slots = {
+            "moka_pot_1": np.array([-0.042 + jit[0], 0.03 + jit[1], 0.0]),
+            "moka_pot_2": np.array([0.042 + jit[2], -0.03 + jit[3], 0.0]),
+        }
+        release = 0.025 + 0.066 + 0.012
+        stages = []
+        if joint_qpos(env, "flat_stove_1_button") < STOVE_ON:
+            stages.append(
+                turn_knob(
+                    rng,
+                    joint="flat_stove_1_button",
+                    body="flat_stove_1_button",
+                    grip_geom="flat_stove_1_g19",
+                    goal=rng.uniform(0.75, 1.0),
+                    name="turn on stove",
+                    grasp_z=0.94,
+                )
+            )
+        for i, pot in enumerate(["moka_pot_1", "moka_pot_2"]):
+
+            def slot(env, pot=pot):
+                return site_pos(env, "flat_stove_1_cook_region") + slots[pot]
+
+            which = ["first", "second"][i]
+            stages.append(grasp_handle(rng, obj=pot, handle=MOKA_HANDLE, name=f"grasp {which} moka pot"))
+            stages.append(
+                place_held(rng, obj=pot, target=slot, release=release, name=f"place {which} moka pot on stove")
+            )
+        return stages
 
 
 __all__ = [

@@ -459,8 +459,12 @@ def grasp_stage(
     descend_speed: float = 0.6,
     close_steps: tuple[int, int] = (10, 14),
     rot_tol: float = 0.06,
+    clear_of: str | None = None,
 ) -> Stage:
     """Approach ``grasp_point`` from above (turned to ``yaw`` on the way), descend, close, lift by ``lift``.
+
+    With ``clear_of`` (the grasped object's name) the approach point is raised above the other objects
+    around the grasp point, so the fingers do not come down on a tall neighbour.
 
     ``grasp_point(env)`` is where the gripper site should be when the fingers close; it is evaluated at the
     start of each primitive (so it follows an object nudged on the way). Randomised per episode: a small
@@ -476,7 +480,10 @@ def grasp_stage(
         return None if yaw is None else yaw_orient(yaw)
 
     def above(env):
-        return grasp_point(env) + off + appr + [0, 0, hov]
+        p = grasp_point(env) + off + appr + [0, 0, hov]
+        if clear_of is not None:
+            p[2] = max(p[2], clear_height(env, clear_of, p - [0, 0, hov]) + 0.04)
+        return p
 
     def at(env):
         memo["grasp"] = grasp_point(env) + off
@@ -530,12 +537,14 @@ def place_stage(
     retreat: float = 0.08,
     open_steps: tuple[int, int] = (8, 12),
     place_tol: float = 0.008,
+    max_hold_dist: float = 0.15,
 ) -> Stage:
     """Carry the held object so that its reference point ``held(env)`` reaches ``goal(env)`` and let go.
 
     The object is raised (straight up) until ``held`` is ``carry`` above the goal, moved across at that
     height, lowered until ``held`` is ``release`` above the goal, released, and the gripper backs off upwards
     by ``retreat``. ``goal`` is evaluated once (when the stage starts); ``jitter_xy`` adds a random offset.
+    If ``held`` is farther than ``max_hold_dist`` from the gripper (the grasp failed), the moves end at once.
     Randomised per episode: carry and release heights, the goal offset, the opening time.
     """
     carry_h = carry + rng.uniform(-0.01, 0.03)
@@ -550,7 +559,10 @@ def place_stage(
 
     def servo(dz: float, rise_only: bool = False):
         def target(env):
-            err = goal_point(env) + [0, 0, dz] - held(env)
+            ref = held(env)
+            if np.linalg.norm(ref - eef_pos(env)) > max_hold_dist:
+                return eef_pos(env)  # the object is not in the hand: stop here (the stage then lets go)
+            err = goal_point(env) + [0, 0, dz] - ref
             if rise_only:
                 err[:2] = 0.0
                 err[2] = max(err[2], 0.0)
@@ -601,3 +613,110 @@ def place_stage(
             MoveTo(up, OPEN, gain=style.gain, max_speed=style.speed, tol=0.02, max_steps=40),
         ],
     )
+
+
+# --------------------------------------------------------------------------- clearance of a top-down grasp
+#
+# A top-down grasp is chosen among candidates (grasp point, closing axis) by how far the open gripper stays
+# from other objects when it sits at the grasp point. The gripper is modelled by three boxes in its own frame
+# (``a`` across the closing axis, ``b`` along it, ``z`` up from the gripper site), measured from the Panda
+# collision meshes: the two open fingers and the hand above them.
+
+GRIPPER_PARTS = np.array(
+    [
+        [[-0.009, -0.065, -0.010], [0.013, -0.039, 0.045]],  # finger
+        [[-0.009, 0.039, -0.010], [0.013, 0.065, 0.045]],  # finger
+        [[-0.026, -0.100, 0.030], [0.037, 0.104, 0.123]],  # hand
+    ]
+)
+ROBOT_PREFIXES = ("robot0_", "gripper0_", "mount0_")
+
+
+def obstacle_boxes(env: LiberoEnv, exclude: str | None, z_lo: float, z_hi: float = np.inf) -> np.ndarray:
+    """World AABBs ``(n, 2, 3)`` of collision geoms (not the robot's, not in ``exclude``'s body tree, nothing
+    larger than a metre) that reach into the height band ``[z_lo, z_hi]``."""
+    import mujoco
+
+    m, d = env.sim.model._model, env.sim.data._data
+    skip_root = -1
+    if exclude is not None:
+        skip_root = int(m.body_rootid[env.robosuite_env.obj_body_id[exclude]])
+    boxes = []
+    for g in range(m.ngeom):
+        if not (m.geom_contype[g] or m.geom_conaffinity[g]):
+            continue
+        b = int(m.geom_bodyid[g])
+        if int(m.body_rootid[b]) == skip_root:
+            continue
+        name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or ""
+        if name.startswith(ROBOT_PREFIXES):
+            continue
+        rot = d.geom_xmat[g].reshape(3, 3)
+        centre = d.geom_xpos[g] + rot @ m.geom_aabb[g][:3]
+        half = np.abs(rot) @ m.geom_aabb[g][3:]
+        lo, hi = centre - half, centre + half
+        if hi[2] < z_lo or lo[2] > z_hi or np.any(half > 0.5):  # floor, walls, table tops
+            continue
+        boxes.append([lo, hi])
+    return np.asarray(boxes, dtype=np.float64).reshape(-1, 2, 3)
+
+
+def box_distance_xy(points: Vec, boxes: np.ndarray) -> np.ndarray:
+    """Horizontal distance ``(n_points, n_boxes)`` from points ``(n, >=2)`` to AABBs (0 inside)."""
+    pts = np.atleast_2d(points)[:, None, :2]
+    gap = np.maximum(np.maximum(boxes[None, :, 0, :2] - pts, pts - boxes[None, :, 1, :2]), 0.0)
+    return np.linalg.norm(gap, axis=-1)
+
+
+def gripper_clearance(point: Vec, axis: Vec, boxes: np.ndarray, grid: int = 5) -> float:
+    """Smallest horizontal distance from the open gripper at ``point`` (fingers closing along ``axis``) to
+    the obstacle boxes that overlap each gripper part in height (inf when none do)."""
+    if len(boxes) == 0:
+        return float("inf")
+    b = np.asarray(axis, dtype=np.float64) * [1, 1, 0]
+    b = b / np.linalg.norm(b)
+    a = np.array([-b[1], b[0], 0.0])
+    best = np.inf
+    t = np.linspace(0.0, 1.0, grid)
+    for lo, hi in GRIPPER_PARTS:
+        z0, z1 = point[2] + lo[2], point[2] + hi[2]
+        near = boxes[(boxes[:, 1, 2] >= z0) & (boxes[:, 0, 2] <= z1)]
+        if len(near) == 0:
+            continue
+        ua = lo[0] + (hi[0] - lo[0]) * t
+        ub = lo[1] + (hi[1] - lo[1]) * t
+        pts = point[None, None, :] + ua[:, None, None] * a + ub[None, :, None] * b
+        best = min(best, float(box_distance_xy(pts.reshape(-1, 3), near).min()))
+    return best
+
+
+def choose_grasp(
+    env: LiberoEnv,
+    obj: str | None,
+    candidates: list[tuple[Vec, Vec, float]],
+    *,
+    want: float = 0.015,
+) -> tuple[Vec, Vec]:
+    """Pick among ``(point, closing axis, cost)`` candidates: the cheapest one whose gripper clearance
+    reaches ``want`` (metres), else the one with the largest clearance. The gripper descends vertically,
+    so everything above the fingertips counts as an obstacle."""
+    if not candidates:
+        raise ValueError(f"{obj}: no grasp candidates")
+    z_lo = min(float(p[2]) for p, _, _ in candidates) + GRIPPER_PARTS[:, 0, 2].min() + 0.002
+    boxes = obstacle_boxes(env, obj, z_lo)
+    best, best_score = None, -np.inf
+    for p, u, cost in candidates:
+        clear = gripper_clearance(np.asarray(p, dtype=np.float64), u, boxes)
+        score = min(clear, want) - cost
+        if score > best_score:
+            best, best_score = (np.asarray(p, dtype=np.float64), np.asarray(u, dtype=np.float64)), score
+    return best
+
+
+def clear_height(env: LiberoEnv, obj: str | None, point: Vec, radius: float = 0.12) -> float:
+    """Top of the tallest obstacle within ``radius`` (horizontally) of ``point``; -inf when there is none."""
+    boxes = obstacle_boxes(env, obj, float(point[2]) - 0.005)
+    if len(boxes) == 0:
+        return -np.inf
+    near = box_distance_xy(point, boxes)[0] < radius
+    return float(boxes[near, 1, 2].max()) if np.any(near) else -np.inf

@@ -10,6 +10,7 @@ from mapvla.envs.libero.experts.base import (
     Style,
     Vec,
     body_pos,
+    choose_grasp,
     closing_yaw,
     grasp_stage,
     pick_and_place,
@@ -86,50 +87,92 @@ class SoupAndSauceInBasket(ScriptedExpert):
         )
 
 
-def basket_slot(env, obj: str, side: float, rng: np.random.Generator, height: float) -> Vec:
-    """A drop point in one half of the basket (``side`` -1 or +1 along world y) for ``obj``'s centre."""
+OPEN_GAP = 0.076  # distance between the open finger pads
+
+
+class BoxGrasp:
+    """Top-down grasp of a box-shaped object across its narrow side, chosen to keep the open gripper clear
+    of neighbours: the grasp may slide along either horizontal axis and turn by up to ``max_turn`` (rad)
+    while the box still fits between the fingers. ``point`` and ``yaw`` share one plan per simulator time."""
+
+    def __init__(self, obj: str, dz: float = 0.002, max_turn: float = 0.35):
+        self.obj, self.dz, self.max_turn = obj, dz, max_turn
+        self._time: float | None = None
+        self._plan: tuple[Vec, Vec] | None = None
+
+    def plan(self, env) -> tuple[Vec, Vec]:
+        t = float(env.sim.data.time)
+        if self._plan is not None and self._time == t:
+            return self._plan
+        centre, axes, half = box_geom(env, self.obj)
+        horizontal = sorted((i for i in range(3) if abs(axes[2, i]) < 0.7), key=lambda k: half[k])
+        short, long_ = horizontal[0], horizontal[-1]
+        u, v = axes[:, short] * [1, 1, 0], axes[:, long_] * [1, 1, 0]
+        u, v = u / np.linalg.norm(u), v / np.linalg.norm(v)
+        w, length = 2 * half[short], 2 * half[long_]
+        base = centre + [0, 0, max(0.0, 0.012 - box_half_height(env, self.obj)) + self.dz]
+        cands = []
+        for turn in np.linspace(-self.max_turn, self.max_turn, 7):
+            span = w * np.cos(turn) + length * abs(np.sin(turn))  # box extent along the turned axis
+            if span > OPEN_GAP - 0.012:
+                continue
+            ut = np.cos(turn) * u + np.sin(turn) * v
+            s_max = max(0.0, (OPEN_GAP - span) / 2 - 0.006)
+            t_max = max(0.0, length / 2 - 0.018)
+            for s in np.linspace(-s_max, s_max, 5):
+                for tt in np.linspace(-t_max, t_max, 5):
+                    cost = 0.05 * (abs(s) + abs(tt)) + 0.004 * abs(turn)
+                    cands.append((base + s * u + tt * v, ut, cost))
+        self._plan = choose_grasp(env, self.obj, cands)
+        self._time = t
+        return self._plan
+
+    def point(self, env) -> Vec:
+        return self.plan(env)[0]
+
+    def yaw(self, env) -> float:
+        return closing_yaw(self.plan(env)[1])
+
+
+#: Basket geometry above its body origin: top of the bottom panel, top of the rim.
+BASKET_FLOOR, BASKET_RIM = 0.022, 0.146
+
+
+def basket_slot(env, side: float, rng: np.random.Generator) -> Vec:
+    """A point on the basket floor in one half of it (``side`` -1 or +1 along world y)."""
     c = site_pos(env, "basket_1_contain_region")
-    floor = body_pos(env, "basket_1")[2] + 0.022  # top of the basket's bottom panel
-    return np.array([c[0] + rng.uniform(-0.015, 0.015), c[1] + side * rng.uniform(0.022, 0.032), floor + height])
+    floor = body_pos(env, "basket_1")[2] + BASKET_FLOOR
+    dx, dy = rng.uniform(-0.015, 0.015), side * rng.uniform(0.02, 0.03)
+    return np.array([c[0] + dx, c[1] + dy, floor])
 
 
-def box_into_basket(env, obj: str, label: str, side: float, rng, style: Style) -> list[Stage]:
-    """Grasp a flat box across its narrow side and drop it into one half of the basket."""
-    half_h = box_half_height(env, obj)
-
-    def grasp_point(env):
-        return box_centre(env, obj) + [0, 0, max(0.0, 0.012 - half_h) + 0.002]
-
+def into_basket(env, obj: str, label: str, side: float, rng, style: Style, grasp) -> list[Stage]:
+    """Grasp ``obj`` (``grasp``: ``(point, yaw)`` callables) and drop it into one half of the basket from
+    just above the rim (the fingers never enter the basket, so they cannot catch on its walls)."""
+    drop = BASKET_RIM - BASKET_FLOOR + 0.025
+    point, yaw = grasp
     return [
-        grasp_stage(f"grasp {label}", grasp_point, rng, style, yaw=box_yaw(obj), lift=0.12),
-        place_stage(
-            f"put {label} in basket",
-            lambda env: box_centre(env, obj),
-            lambda env: basket_slot(env, obj, side, rng, half_h),
-            rng,
-            style,
-            carry=0.16,
-            release=0.035,
-        ),
-    ]
-
-
-def can_into_basket(env, obj: str, label: str, side: float, rng, style: Style) -> list[Stage]:
-    """Grasp an upright can at mid-height and drop it into one half of the basket."""
-    half_h = 0.038
-
-    return [
-        grasp_stage(f"grasp {label}", lambda env: body_pos(env, obj), rng, style, lift=0.12),
+        grasp_stage(f"grasp {label}", point, rng, style, yaw=yaw, lift=0.12, clear_of=obj),
         place_stage(
             f"put {label} in basket",
             lambda env: body_pos(env, obj),
-            lambda env: basket_slot(env, obj, side, rng, half_h),
+            lambda env: basket_slot(env, side, rng),
             rng,
             style,
-            carry=0.17,
-            release=0.03,
+            carry=drop + 0.05,
+            release=drop,
         ),
     ]
+
+
+def box_grasp(obj: str):
+    g = BoxGrasp(obj)
+    return g.point, g.yaw
+
+
+def can_grasp(obj: str):
+    """An upright can: grasped at its body origin (mid-height), fingers along world y."""
+    return (lambda env: body_pos(env, obj)), None
 
 
 @register
@@ -141,9 +184,9 @@ class CreamCheeseAndButterInBasket(ScriptedExpert):
     def plan(self, env, rng: np.random.Generator) -> list[Stage]:
         style = Style.draw(rng)
         side = float(rng.choice([-1.0, 1.0]))
-        return box_into_basket(env, "cream_cheese_1", "cream cheese", side, rng, style) + box_into_basket(
-            env, "butter_1", "butter", -side, rng, style
-        )
+        return into_basket(
+            env, "cream_cheese_1", "cream cheese", side, rng, style, box_grasp("cream_cheese_1")
+        ) + into_basket(env, "butter_1", "butter", -side, rng, style, box_grasp("butter_1"))
 
 
 @register
@@ -155,6 +198,6 @@ class SoupAndCreamCheeseInBasket(ScriptedExpert):
     def plan(self, env, rng: np.random.Generator) -> list[Stage]:
         style = Style.draw(rng)
         side = float(rng.choice([-1.0, 1.0]))
-        return can_into_basket(env, "alphabet_soup_1", "alphabet soup", side, rng, style) + box_into_basket(
-            env, "cream_cheese_1", "cream cheese", -side, rng, style
-        )
+        return into_basket(
+            env, "alphabet_soup_1", "alphabet soup", side, rng, style, can_grasp("alphabet_soup_1")
+        ) + into_basket(env, "cream_cheese_1", "cream cheese", -side, rng, style, box_grasp("cream_cheese_1"))

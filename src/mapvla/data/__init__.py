@@ -1,0 +1,30 @@
+"""Demonstrations: the in-memory :class:`Episode`, dataset files (LeRobot v3.0, LIBERO HDF5), collection."""
+
+from mapvla.data.episode import Episode, EpisodeError
+from mapvla.data.lerobot import (
+    LIBERO_LEROBOT_KEYS,
+    MAPVLA_KEYS,
+    DatasetError,
+    DatasetWriter,
+    DemoDataset,
+    EpisodeMeta,
+    KeyMap,
+    VideoConfig,
+    open_dataset,
+    write_dataset,
+)
+
+__all__ = [
+    "LIBERO_LEROBOT_KEYS",
+    "MAPVLA_KEYS",
+    "DatasetError",
+    "DatasetWriter",
+    "DemoDataset",
+    "Episode",
+    "EpisodeError",
+    "EpisodeMeta",
+    "KeyMap",
+    "VideoConfig",
+    "open_dataset",
+    "write_dataset",
+]

@@ -1,0 +1,841 @@
+"""Collect successful scripted-expert demonstrations of LIBERO tasks into a LeRobot v3.0 dataset.
+
+    python -m mapvla.data.collect --tasks 0 1 --demos-per-task 40 --seed 0 --image-size 128 \
+        --workers 2 --out DIR
+
+Each attempt starts from a fresh object placement drawn by LIBERO's own reset with a seed derived from
+``(seed, task, attempt)`` (:func:`attempt_seed`), never from the suite's evaluation init states. The expert
+runs without rendering while the flattened simulator state of every kept step is recorded (no-op steps
+dropped); only a successful episode is then rendered, by restoring each recorded state, and encoded.
+
+Resumable: every finished attempt is written at once under ``DIR/mapvla/staging/`` (successful episodes as a
+folder of safetensors + JSON + one mp4 per camera, written to a temporary name and renamed; every attempt as
+a line of ``attempts.jsonl``). A re-run with the same settings skips what is there and carries on; the dataset
+is then (re)assembled from the staged episodes. A simulator error is recorded as a failed attempt with its
+message; attempts per task are capped, and a task whose first ``give_up_after`` attempts all fail is
+abandoned.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime as _dt
+import importlib
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+import traceback
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from mapvla.data.episode import Episode
+from mapvla.data.lerobot import (
+    DatasetWriter,
+    VideoConfig,
+    dataset_checksum,
+    decode_video,
+    encode_video,
+    psnr,
+)
+from mapvla.envs.base import CAMERAS
+
+STAGING = "mapvla/staging"
+MANIFEST = "mapvla/manifest.json"
+ATTEMPTS_JSON = "mapvla/attempts.json"
+FPS = 20
+SEED_RULE = (
+    "env seed = SeedSequence([seed, task, attempt]).generate_state(1)[0] & 0x7fffffff; "
+    "expert rng = default_rng([seed, task, attempt, 1]); evaluation init states are never used"
+)
+#: Settings that change what an attempt produces: a staging folder is only resumed with the same values.
+INVARIANTS = ("suite", "seed", "image_size", "cameras", "max_steps", "keep_failed", "sim_states", "video")
+
+
+class CollectError(RuntimeError):
+    """A collection that cannot start or resume as asked."""
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    out: str
+    tasks: tuple[int, ...]
+    demos_per_task: int = 40
+    seed: int = 0
+    suite: str = "libero_10"
+    image_size: int = 128
+    cameras: tuple[str, ...] = CAMERAS
+    workers: int = 2  # 0: run in this process
+    max_attempts: int | None = None  # per task; None: 2 * demos_per_task + 10
+    give_up_after: int = 20  # abandon a task whose first this-many attempts all failed
+    max_steps: int | None = None  # expert step cap (None: the suite's limit)
+    keep_failed: bool = False  # also keep unsuccessful episodes (debugging, tests)
+    sim_states: bool = True  # save per-frame simulator states in mapvla/episodes/
+    video: VideoConfig = VideoConfig()
+    backend: str = "mapvla.data.collect:LiberoBackend"
+    progress: bool = True
+    command: str | None = None
+
+    def attempt_cap(self) -> int:
+        return self.max_attempts if self.max_attempts is not None else 2 * self.demos_per_task + 10
+
+    def invariants(self) -> dict:
+        d = asdict(self)
+        return {k: (list(d[k]) if isinstance(d[k], tuple) else d[k]) for k in INVARIANTS}
+
+
+def attempt_seed(seed: int, task: int, attempt: int) -> int:
+    """The environment seed of attempt ``attempt`` of ``task`` (deterministic, distinct, < 2**31)."""
+    return int(np.random.SeedSequence([int(seed), int(task), int(attempt)]).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+def expert_rng(seed: int, task: int, attempt: int) -> np.random.Generator:
+    """The random generator that varies the expert's motion in that attempt."""
+    return np.random.default_rng([int(seed), int(task), int(attempt), 1])
+
+
+# ------------------------------------------------------------------------------------------------ backend
+class LiberoBackend:
+    """One LIBERO task and its scripted expert, built once per worker process and task."""
+
+    def __init__(
+        self, suite: str, task_id: int, image_size: int, cameras: Sequence[str], max_steps: int | None
+    ):
+        from mapvla.envs.libero.env import LiberoConfig, LiberoEnv
+        from mapvla.envs.libero.experts.registry import get_expert
+
+        self.expert = get_expert(suite, task_id)  # fails fast (KeyError) when the task has no expert
+        self.env = LiberoEnv(
+            LiberoConfig(suite=suite, task_id=task_id, image_size=image_size, cameras=tuple(cameras))
+        )
+        self.instruction = self.env.instruction
+        self.max_steps = max_steps
+
+    @property
+    def expert_name(self) -> str:
+        return type(self.expert).__name__
+
+    def run(self, env_seed: int, rng: np.random.Generator):
+        """One expert episode from the placement of ``env_seed`` (an ``ExpertEpisode`` with sim states)."""
+        from mapvla.envs.libero.experts.run import run_expert
+
+        return run_expert(self.env, self.expert, rng, seed=env_seed, max_steps=self.max_steps, record=True)
+
+    def render(self, sim_states: Sequence[np.ndarray]) -> dict[str, np.ndarray]:
+        """Camera images at each recorded state (restored, then rendered); camera -> (T, H, W, 3) uint8."""
+        frames: dict[str, list[np.ndarray]] = {}
+        for s in sim_states:
+            self.env.set_sim_state(s)
+            for cam, img in self.env.render().items():
+                frames.setdefault(cam, []).append(img)
+        return {c: np.stack(v) for c, v in frames.items()}
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def _load_backend_class(spec: str):
+    module, _, name = spec.partition(":")
+    if not name:
+        raise CollectError(f"backend {spec!r} must be 'module:Class'")
+    return getattr(importlib.import_module(module), name)
+
+
+# ------------------------------------------------------------------------------------------------ worker
+_BACKENDS: OrderedDict[tuple, object] = OrderedDict()
+_MAX_BACKENDS = 2  # environments kept alive per worker process (task switches are rare)
+
+
+def _init_worker() -> None:
+    os.environ["LP_NUM_THREADS"] = "1"  # llvmpipe software rendering: one thread per worker process
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    if os.environ.get("CUDA_VISIBLE_DEVICES") == "" and "MUJOCO_EGL_DEVICE_ID" not in os.environ:
+        # robosuite picks its EGL device from CUDA_VISIBLE_DEVICES and fails on an empty value; the workers
+        # use no CUDA, so let it try every EGL device instead
+        del os.environ["CUDA_VISIBLE_DEVICES"]
+
+
+def _get_backend(job: dict):
+    key = (
+        job["backend"],
+        job["suite"],
+        job["task"],
+        job["image_size"],
+        tuple(job["cameras"]),
+        job["max_steps"],
+    )
+    if key in _BACKENDS:
+        _BACKENDS.move_to_end(key)
+        return _BACKENDS[key]
+    cls = _load_backend_class(job["backend"])
+    backend = cls(job["suite"], job["task"], job["image_size"], job["cameras"], job["max_steps"])
+    _BACKENDS[key] = backend
+    while len(_BACKENDS) > _MAX_BACKENDS:
+        _, old = _BACKENDS.popitem(last=False)
+        _close_quietly(old)
+    return backend
+
+
+def _drop_backend(job: dict) -> None:
+    for key in [k for k in _BACKENDS if k[2] == job["task"]]:
+        _close_quietly(_BACKENDS.pop(key))
+
+
+def _close_quietly(backend) -> None:
+    with contextlib.suppress(Exception):  # teardown of GL contexts is noisy
+        backend.close()
+
+
+def run_attempt(job: dict) -> dict:
+    """Run one attempt (in a worker process); stage the episode if it is kept. Returns the attempt record."""
+    t0 = time.time()
+    rec = {
+        "task": job["task"],
+        "attempt": job["attempt"],
+        "seed": job["env_seed"],
+        "success": False,
+        "steps": 0,
+        "frames": 0,
+        "error": None,
+        "staged": False,
+        "pid": os.getpid(),
+    }
+    try:
+        backend = _get_backend(job)
+    except Exception as e:  # noqa: BLE001 - a task that cannot be built is recorded, not raised
+        rec.update(error=f"building the task failed: {type(e).__name__}: {e}", fatal=True)
+        rec["seconds"] = round(time.time() - t0, 3)
+        return rec
+    try:
+        ep = backend.run(job["env_seed"], expert_rng(job["seed"], job["task"], job["attempt"]))
+    except Exception as e:  # noqa: BLE001 - a crash mid-episode is a failed attempt
+        rec["error"] = f"{type(e).__name__}: {e}"
+        rec["traceback"] = traceback.format_exc(limit=6)[-2000:]
+        rec["seconds"] = round(time.time() - t0, 3)
+        _drop_backend(job)  # rebuild the simulator after a crash
+        return rec
+    t_run = time.time() - t0
+    rec.update(success=bool(ep.success), steps=int(ep.steps), frames=int(len(ep.actions)), error=ep.error)
+    rec["run_seconds"] = round(t_run, 3)
+    if ep.error is not None:
+        _drop_backend(job)
+    if (ep.success or job["keep_failed"]) and len(ep.actions) > 0 and ep.error is None:
+        try:
+            timing = _stage_episode(job, backend, ep)
+            rec.update(timing)
+            rec["staged"] = True
+        except Exception as e:  # noqa: BLE001 - rendering or writing failed: record it, keep going
+            rec["error"] = f"staging failed: {type(e).__name__}: {e}"
+            rec["success"] = False
+            _drop_backend(job)
+    rec["seconds"] = round(time.time() - t0, 3)
+    return rec
+
+
+def _stage_episode(job: dict, backend, ep) -> dict:
+    from safetensors.numpy import save_file
+
+    final = Path(job["staging"]) / f"task-{job['task']:02d}" / f"attempt-{job['attempt']:05d}"
+    tmp = final.parent / f".tmp-{final.name}-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    t0 = time.time()
+    images = backend.render(ep.sim_states)
+    t_render = time.time() - t0
+    video = VideoConfig(**job["video"])
+    quality = {}
+    t0 = time.time()
+    for cam in job["cameras"]:
+        path = tmp / f"{cam}.mp4"
+        encode_video(images[cam], path, FPS, video)
+        quality[cam] = round(psnr(decode_video(path, fps=FPS), images[cam]), 3)
+    t_encode = time.time() - t0
+    arrays = {
+        "states": ep.states,
+        "actions": ep.actions,
+        "stages": ep.stages,
+        "eef_pos": ep.eef_pos,
+        "eef_quat": ep.eef_quat,
+        "gripper_qpos": ep.gripper_qpos,
+    }
+    if job["sim_states"]:
+        arrays["sim_states"] = np.stack(ep.sim_states).astype(np.float64)
+        if ep.goal_progress:
+            arrays["goal_progress"] = np.asarray(ep.goal_progress, dtype=np.uint8)
+    save_file({k: np.ascontiguousarray(v) for k, v in arrays.items()}, str(tmp / "arrays.safetensors"))
+    info = {
+        "task": job["task"],
+        "attempt": job["attempt"],
+        "suite": job["suite"],
+        "seed": job["env_seed"],
+        "instruction": backend.instruction,
+        "expert": getattr(backend, "expert_name", type(backend).__name__),
+        "stage_names": list(ep.stage_names),
+        "success": bool(ep.success),
+        "steps": int(ep.steps),
+        "frames": int(len(ep.actions)),
+        "image_size": job["image_size"],
+        "cameras": list(job["cameras"]),
+        "psnr_db": quality,
+        "render_seconds": round(t_render, 3),
+        "encode_seconds": round(t_encode, 3),
+    }
+    with open(tmp / "episode.json", "w", encoding="utf-8") as f:
+        json.dump(info, f, indent=2)
+    if final.exists():  # a stale copy from an interrupted run: this one replaces it
+        shutil.rmtree(final)
+    os.rename(tmp, final)
+    return {
+        "render_seconds": info["render_seconds"],
+        "encode_seconds": info["encode_seconds"],
+        "psnr_db": quality,
+    }
+
+
+# ------------------------------------------------------------------------------------------------ staging
+@dataclass
+class _TaskState:
+    task: int
+    target: int
+    cap: int
+    staged: dict[int, dict] = field(default_factory=dict)  # attempt -> episode.json of staged episodes
+    records: dict[int, dict] = field(default_factory=dict)  # attempt -> attempt record (all attempts)
+    inflight: set[int] = field(default_factory=set)
+    abandoned: str | None = None
+    crashes: dict[int, int] = field(default_factory=dict)
+
+    @property
+    def kept(self) -> int:
+        return len(self.staged)
+
+    def done(self) -> bool:
+        return self.abandoned is not None or self.kept >= self.target
+
+    def next_attempt(self) -> int | None:
+        if self.done() or self.kept + len(self.inflight) >= self.target:
+            return None
+        a = 0
+        while a in self.records or a in self.staged or a in self.inflight:
+            a += 1
+        return a if a < self.cap else None
+
+
+def _read_staging(staging: Path, config: CollectConfig) -> dict:
+    """Staging settings; checks (or records) that this run's settings match those it was started with."""
+    cfg_path = staging / "config.json"
+    now = config.invariants()
+    if cfg_path.exists():
+        saved = json.loads(cfg_path.read_text())
+        diff = {k: (saved["invariants"].get(k), now[k]) for k in now if saved["invariants"].get(k) != now[k]}
+        if diff:
+            lines = ", ".join(f"{k}: staged {a!r} vs now {b!r}" for k, (a, b) in diff.items())
+            raise CollectError(
+                f"{staging}: was collected with other settings ({lines}); use the same settings to resume, "
+                f"or another --out"
+            )
+    else:
+        saved = {"invariants": now, "targets": {}}
+    for t in config.tasks:
+        saved["targets"][str(t)] = config.demos_per_task
+    staging.mkdir(parents=True, exist_ok=True)
+    tmp = cfg_path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(saved, indent=2))
+    os.replace(tmp, cfg_path)
+    return saved
+
+
+def _scan_staged(staging: Path) -> dict[int, dict[int, dict]]:
+    out: dict[int, dict[int, dict]] = {}
+    for task_dir in sorted(staging.glob("task-*")):
+        for ep_dir in sorted(task_dir.glob("attempt-*")):
+            info_path = ep_dir / "episode.json"
+            if not info_path.exists():
+                continue
+            info = json.loads(info_path.read_text())
+            info["dir"] = str(ep_dir)
+            out.setdefault(int(info["task"]), {})[int(info["attempt"])] = info
+    return out
+
+
+def _read_attempts(staging: Path) -> list[dict]:
+    path = staging / "attempts.jsonl"
+    if not path.exists():
+        return []
+    recs = []
+    with open(path, encoding="utf-8") as f:
+        for line in f:
+            line = line.strip()
+            if line:
+                try:
+                    recs.append(json.loads(line))
+                except json.JSONDecodeError:
+                    continue  # a line cut by an interruption
+    return recs
+
+
+def _append_attempt(staging: Path, rec: dict) -> None:
+    with open(staging / "attempts.jsonl", "a", encoding="utf-8") as f:
+        f.write(json.dumps(rec, sort_keys=True) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+# ------------------------------------------------------------------------------------------------- main loop
+def collect(config: CollectConfig) -> dict:
+    """Collect (or resume) and assemble the dataset in ``config.out``; returns the manifest."""
+    if config.demos_per_task < 0:
+        raise CollectError(f"demos_per_task must be >= 0, got {config.demos_per_task}")
+    if not config.tasks:
+        raise CollectError("no tasks given")
+    t_start = time.time()
+    out = Path(config.out)
+    staging = out / STAGING
+    saved = _read_staging(staging, config)
+    staged = _scan_staged(staging)
+    records = _read_attempts(staging)
+    states: dict[int, _TaskState] = {}
+    for t in config.tasks:
+        st = _TaskState(task=t, target=config.demos_per_task, cap=config.attempt_cap())
+        st.staged = dict(staged.get(t, {}))
+        for r in records:
+            if r["task"] == t:
+                st.records[int(r["attempt"])] = r
+        for a in st.staged:  # staged but its record was lost to an interruption
+            lost = {"task": t, "attempt": a, "seed": st.staged[a]["seed"], "success": st.staged[a]["success"]}
+            st.records.setdefault(a, {**lost, "staged": True, "recovered": True})
+        no_success = st.kept == 0 and not any(r.get("success") for r in st.records.values())
+        if no_success and len(st.records) >= config.give_up_after:
+            st.abandoned = f"no success in the first {len(st.records)} attempts"
+        states[t] = st
+    # an attempt whose staged folder is missing but which succeeded must run again (its data is gone)
+    for st in states.values():
+        for a in [a for a, r in st.records.items() if r.get("staged") and a not in st.staged]:
+            del st.records[a]
+
+    new_records = _run_jobs(config, states, staging)
+    manifest = assemble(
+        out, config=config, saved=saved, new_records=new_records, wall_seconds=time.time() - t_start
+    )
+    return manifest
+
+
+def _job(config: CollectConfig, task: int, attempt: int, staging: Path) -> dict:
+    return {
+        "task": task,
+        "attempt": attempt,
+        "seed": config.seed,
+        "env_seed": attempt_seed(config.seed, task, attempt),
+        "suite": config.suite,
+        "image_size": config.image_size,
+        "cameras": list(config.cameras),
+        "max_steps": config.max_steps,
+        "keep_failed": config.keep_failed,
+        "sim_states": config.sim_states,
+        "video": asdict(config.video),
+        "backend": config.backend,
+        "staging": str(staging),
+    }
+
+
+def _run_jobs(config: CollectConfig, states: dict[int, _TaskState], staging: Path) -> list[dict]:
+    from tqdm import tqdm
+
+    total = sum(st.target for st in states.values())
+    bar = tqdm(
+        total=total,
+        initial=min(total, sum(min(st.kept, st.target) for st in states.values())),
+        desc=f"collecting {config.suite} tasks {list(config.tasks)}",
+        unit="demo",
+        disable=not config.progress,
+        dynamic_ncols=True,
+    )
+    new_records: list[dict] = []
+    counts = {"attempts": 0, "failed": 0}
+
+    def next_job() -> dict | None:
+        for t in config.tasks:
+            st = states[t]
+            a = st.next_attempt()
+            if a is not None:
+                st.inflight.add(a)
+                return _job(config, t, a, staging)
+        return None
+
+    def handle(rec: dict) -> None:
+        st = states[rec["task"]]
+        st.inflight.discard(rec["attempt"])
+        st.records[rec["attempt"]] = rec
+        _append_attempt(staging, rec)
+        new_records.append(rec)
+        counts["attempts"] += 1
+        if rec.get("staged"):
+            ep_dir = staging / f"task-{rec['task']:02d}" / f"attempt-{rec['attempt']:05d}"
+            info = json.loads((ep_dir / "episode.json").read_text())
+            info["dir"] = str(ep_dir)
+            st.staged[rec["attempt"]] = info
+            if st.kept <= st.target:
+                bar.update(1)
+        else:
+            counts["failed"] += 1
+        if rec.get("fatal"):
+            st.abandoned = rec["error"]
+            bar.write(f"task {st.task}: abandoned: {rec['error']}")
+        elif (
+            st.kept == 0
+            and len(st.records) >= config.give_up_after
+            and st.abandoned is None
+            and not any(r.get("success") for r in st.records.values())
+        ):
+            st.abandoned = f"no success in the first {len(st.records)} attempts"
+            bar.write(f"task {st.task}: abandoned: {st.abandoned}")
+        if rec.get("error") and not rec.get("fatal"):
+            bar.write(f"task {rec['task']} attempt {rec['attempt']}: {rec['error'][:200]}")
+        bar.set_postfix(attempts=counts["attempts"], failed=counts["failed"])
+
+    try:
+        if config.workers <= 0:
+            _init_worker_in_process()
+            while (job := next_job()) is not None:
+                handle(run_attempt(job))
+        else:
+            _run_pool(config, states, next_job, handle)
+    finally:
+        bar.close()
+        if config.workers <= 0:
+            for b in list(_BACKENDS.values()):
+                _close_quietly(b)
+            _BACKENDS.clear()
+    return new_records
+
+
+def _init_worker_in_process() -> None:
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+
+
+def _run_pool(config: CollectConfig, states: dict[int, _TaskState], next_job, handle) -> None:
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    ctx = mp.get_context("spawn")
+    while True:
+        pool = ProcessPoolExecutor(max_workers=config.workers, mp_context=ctx, initializer=_init_worker)
+        inflight: dict = {}
+        crashed: list[dict] = []
+        broken = False
+        try:
+            while True:
+                while len(inflight) < config.workers and (job := next_job()) is not None:
+                    inflight[pool.submit(run_attempt, job)] = job
+                if not inflight:
+                    return
+                done, _ = wait(inflight, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    job = inflight.pop(fut)
+                    try:
+                        rec = fut.result()
+                    except BrokenProcessPool:
+                        crashed.append(job)
+                        broken = True
+                        continue
+                    handle(rec)
+                if broken:
+                    crashed.extend(inflight.values())
+                    break
+        finally:
+            pool.shutdown(wait=not broken, cancel_futures=True)
+        # a worker process died (a hard simulator crash): the jobs it had are retried once, then recorded
+        for job in crashed:
+            st = states[job["task"]]
+            st.inflight.discard(job["attempt"])
+            n = st.crashes[job["attempt"]] = st.crashes.get(job["attempt"], 0) + 1
+            if n >= 2:
+                handle(
+                    {
+                        "task": job["task"],
+                        "attempt": job["attempt"],
+                        "seed": job["env_seed"],
+                        "success": False,
+                        "steps": 0,
+                        "frames": 0,
+                        "staged": False,
+                        "error": "the worker process died during this attempt (twice)",
+                    }
+                )
+
+
+# ------------------------------------------------------------------------------------------------ assembly
+def _selected(staging: Path, targets: dict[str, int]) -> list[dict]:
+    staged = _scan_staged(staging)
+    out = []
+    for t in sorted(int(k) for k in targets):
+        eps = [staged[t][a] for a in sorted(staged.get(t, {}))]
+        out.extend(eps[: int(targets[str(t)])])
+    return out
+
+
+def assemble(
+    out: str | os.PathLike,
+    *,
+    config: CollectConfig | None = None,
+    saved: dict | None = None,
+    new_records: Sequence[dict] = (),
+    wall_seconds: float = 0.0,
+) -> dict:
+    """(Re)build the dataset in ``out`` from its staged episodes, and write the manifest and attempts table.
+
+    Every task ever staged in ``out`` is included, with the first ``demos_per_task`` episodes (by attempt) of
+    the latest run that asked for it, tasks in increasing id.
+    """
+    from safetensors.numpy import load_file
+
+    out = Path(out)
+    staging = out / STAGING
+    if saved is None:
+        cfg_path = staging / "config.json"
+        if not cfg_path.exists():
+            raise CollectError(f"{out}: no collection staged there ({cfg_path} is missing)")
+        saved = json.loads(cfg_path.read_text())
+    inv = saved["invariants"]
+    video = VideoConfig(**inv["video"])
+    episodes = _selected(staging, saved["targets"])
+    if not episodes:
+        raise CollectError(f"{out}: no episodes were collected; see {staging / 'attempts.jsonl'}")
+    t0 = time.time()
+    description = {"collection": {"suite": inv["suite"], "seed": inv["seed"], "manifest": MANIFEST}}
+    with DatasetWriter(
+        out, cameras=inv["cameras"], video=video, overwrite=True, description=description
+    ) as w:
+        for info in episodes:
+            d = Path(info["dir"])
+            arr = load_file(str(d / "arrays.safetensors"))
+            meta = {
+                "seed": info["seed"],
+                "success": info["success"],
+                "attempt": info["attempt"],
+                "steps": info["steps"],
+                "expert": info.get("expert"),
+                "psnr_db": info.get("psnr_db"),
+            }
+            ep = Episode(
+                instruction=info["instruction"],
+                states=arr["states"],
+                actions=arr["actions"],
+                suite=info["suite"],
+                task_id=int(info["task"]),
+                eef_pos=arr["eef_pos"],
+                eef_quat=arr["eef_quat"],
+                gripper_qpos=arr["gripper_qpos"],
+                stages=arr["stages"],
+                stage_names=info["stage_names"],
+                meta=meta,
+            )
+            extras = {k: arr[k] for k in ("sim_states", "goal_progress") if k in arr}
+            w.add_episode(ep, videos={c: d / f"{c}.mp4" for c in inv["cameras"]}, extras=extras or None)
+        summary = w.close()
+    t_assemble = time.time() - t0
+
+    records = _read_attempts(staging)
+    by_key = {}
+    for r in records:
+        by_key[(r["task"], r["attempt"])] = r
+    all_records = [by_key[k] for k in sorted(by_key)]
+    _write_json(out / ATTEMPTS_JSON, all_records)
+    manifest = _manifest(
+        out, saved, episodes, all_records, new_records, summary, config, wall_seconds, t_assemble
+    )
+    _write_json(out / MANIFEST, manifest)
+    return manifest
+
+
+def _manifest(out, saved, episodes, records, new_records, summary, config, wall_seconds, t_assemble) -> dict:
+    inv = saved["invariants"]
+    tasks = {}
+    for t in sorted(int(k) for k in saved["targets"]):
+        recs = [r for r in records if r["task"] == t]
+        kept = [e for e in episodes if int(e["task"]) == t]
+        succ = sum(1 for r in recs if r.get("success"))
+        times = [r["seconds"] for r in recs if r.get("staged") and "seconds" in r]
+        tasks[str(t)] = {
+            "instruction": kept[0]["instruction"] if kept else None,
+            "target": int(saved["targets"][str(t)]),
+            "kept": len(kept),
+            "attempts": len(recs),
+            "successes": succ,
+            "errors": sum(1 for r in recs if r.get("error")),
+            "success_rate": round(succ / len(recs), 4) if recs else None,
+            "mean_frames": round(float(np.mean([e["frames"] for e in kept])), 1) if kept else None,
+            "seconds_per_kept_episode": round(float(np.mean(times)), 2) if times else None,
+        }
+    staged_recs = [r for r in records if r.get("staged") and "seconds" in r]
+    frames_rendered = sum(r.get("frames", 0) for r in staged_recs)
+    render_s = sum(r.get("render_seconds", 0.0) for r in staged_recs)
+    worker_s = sum(r.get("seconds", 0.0) for r in records)
+    n_ep, n_frames, nbytes = summary["episodes"], summary["frames"], summary["bytes"]
+    prev = {}
+    mpath = out / MANIFEST
+    if mpath.exists():
+        try:
+            prev = json.loads(mpath.read_text())
+        except json.JSONDecodeError:
+            prev = {}
+    run = {
+        "command": (config.command if config and config.command else None) or " ".join(sys.argv),
+        "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "code_version": code_version(),
+        "machine": machine_description(),
+        "workers": config.workers if config else None,
+        "tasks": list(config.tasks) if config else None,
+        "new_attempts": len(new_records),
+        "new_episodes": sum(1 for r in new_records if r.get("staged")),
+        "wall_seconds": round(wall_seconds, 1),
+    }
+    runs = list(prev.get("runs", [])) + [run]
+    return {
+        "dataset": str(out),
+        "suite": inv["suite"],
+        "seed": inv["seed"],
+        "settings": inv,
+        "seed_rule": SEED_RULE,
+        "command": run["command"],
+        "code_version": run["code_version"],
+        "date": run["date"],
+        "machine": run["machine"],
+        "tasks": tasks,
+        "attempts": len(records),
+        "attempt_success_rate": round(sum(1 for r in records if r.get("success")) / len(records), 4)
+        if records
+        else None,
+        "timing": {
+            "wall_seconds_this_run": round(wall_seconds, 1),
+            "assemble_seconds": round(t_assemble, 1),
+            "worker_seconds_all_attempts": round(worker_s, 1),
+            "worker_seconds_per_kept_episode": round(worker_s / n_ep, 2) if n_ep else None,
+            "render_ms_per_frame_all_cameras": round(1000 * render_s / frames_rendered, 1)
+            if frames_rendered
+            else None,
+        },
+        "size": {
+            "episodes": n_ep,
+            "frames": n_frames,
+            "bytes": nbytes,
+            "bytes_per_episode": round(nbytes / n_ep) if n_ep else None,
+            "bytes_per_frame": round(nbytes / n_frames, 1) if n_frames else None,
+        },
+        "psnr_db": summary.get("psnr_db"),
+        "checksum_sha256": dataset_checksum(out),
+        "runs": runs,
+    }
+
+
+def _write_json(path: Path, data) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+
+
+def code_version() -> str:
+    try:
+        res = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            cwd=Path(__file__).resolve().parent,
+        )
+        return res.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def machine_description() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    system = f"{platform.system()} {platform.release()}"
+    return f"{cpu}, {os.cpu_count()} cores, {system}, Python {platform.python_version()}"
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tasks", type=int, nargs="+", required=True)
+    p.add_argument("--demos-per-task", type=int, default=40)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--suite", default="libero_10")
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--cameras", nargs="+", default=list(CAMERAS))
+    p.add_argument("--workers", type=int, default=2, help="worker processes (0: run in this process)")
+    p.add_argument("--max-attempts", type=int, default=None, help="per task (default 2 * demos + 10)")
+    p.add_argument("--give-up-after", type=int, default=20)
+    p.add_argument("--max-steps", type=int, default=None, help="expert step cap (default: the suite's)")
+    p.add_argument("--keep-failed", action="store_true", help="also keep unsuccessful episodes")
+    p.add_argument("--no-sim-states", action="store_true", help="do not save per-frame simulator states")
+    p.add_argument("--crf", type=int, default=VideoConfig.crf)
+    p.add_argument("--gop", type=int, default=VideoConfig.gop)
+    p.add_argument(
+        "--assemble-only", action="store_true", help="rebuild the dataset from the staged episodes"
+    )
+    p.add_argument("--clean-staging", action="store_true", help="delete the staging folder after assembly")
+    p.add_argument("--out", required=True)
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--backend", default=CollectConfig.backend, help="module:Class running one task (tests)")
+    a = p.parse_args(argv)
+    command = "python -m mapvla.data.collect " + " ".join(sys.argv[1:] if argv is None else argv)
+    config = CollectConfig(
+        out=a.out,
+        tasks=tuple(a.tasks),
+        demos_per_task=a.demos_per_task,
+        seed=a.seed,
+        suite=a.suite,
+        image_size=a.image_size,
+        cameras=tuple(a.cameras),
+        workers=a.workers,
+        max_attempts=a.max_attempts,
+        give_up_after=a.give_up_after,
+        max_steps=a.max_steps,
+        keep_failed=a.keep_failed,
+        sim_states=not a.no_sim_states,
+        video=replace(VideoConfig(), crf=a.crf, gop=a.gop),
+        progress=not a.no_progress,
+        backend=a.backend,
+        command=command,
+    )
+    t0 = time.time()
+    manifest = assemble(a.out, config=config) if a.assemble_only else collect(config)
+    if a.clean_staging:
+        shutil.rmtree(Path(a.out) / STAGING, ignore_errors=True)
+    size = manifest["size"]
+    print(
+        f"{a.out}: {size['episodes']} episodes, {size['frames']} frames, {size['bytes'] / 2**20:.1f} MiB "
+        f"({size['bytes_per_frame']} bytes/frame); attempts {manifest['attempts']}, success rate "
+        f"{manifest['attempt_success_rate']}; {time.time() - t0:.0f} s; PSNR {manifest['psnr_db']}",
+        flush=True,
+    )
+    for t, s in manifest["tasks"].items():
+        print(
+            f"  task {t}: kept {s['kept']}/{s['target']}, attempts {s['attempts']}, "
+            f"successes {s['successes']}"
+        )
+    return manifest
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,172 @@
+"""Memory prompt construction end to end: segment, align, tune prompts, store the memory library.
+
+For every task: pick the reference demonstration, find its key poses (RDP), put stage boundaries at the
+midpoints, align every demonstration to it (DTW) to label every frame with a stage. Then tune the soft
+prompts of the requested granularities (``stage`` for MAP-VLA; ``task`` and ``universal`` for the
+ablation) with the frozen policy's own loss, and store everything as a :class:`MemoryLibrary`.
+
+Tuning is checkpointed under ``<out>/tuning/<granularity>/``; re-running the build resumes it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mapvla.data.episode import Episode
+from mapvla.data.frames import FrameSet
+from mapvla.offline.library import MemoryLibrary, TaskMemory
+from mapvla.offline.prompts import GRANULARITIES, PromptLayout
+from mapvla.offline.segmentation import DEFAULT_SEGMENTATION_FEATURES, StateFeatures, segment_task
+from mapvla.offline.tuning import PrefixCache, TuneConfig, tune_prompts
+from mapvla.online.retrieval import DEFAULT_RETRIEVAL_FEATURES
+from mapvla.policies.base import VLAPolicy
+
+
+@dataclass(frozen=True)
+class MemoryConfig:
+    epsilon: float = 0.03  # RDP tolerance in segmentation-feature units (metres of eef position)
+    reference_rule: str = "medoid"
+    force_gripper: bool = True
+    band: int | None = None
+    segmentation_features: StateFeatures = DEFAULT_SEGMENTATION_FEATURES
+    retrieval_features: StateFeatures = DEFAULT_RETRIEVAL_FEATURES
+    window: int = 10
+    granularities: tuple[str, ...] = ("stage", "task", "universal")
+    tune: TuneConfig = field(default_factory=TuneConfig)
+
+    def __post_init__(self) -> None:
+        bad = [g for g in self.granularities if g not in GRANULARITIES]
+        if bad:
+            raise ValueError(f"unknown prompt granularities {bad}; choose from {GRANULARITIES}")
+        if self.epsilon <= 0:
+            raise ValueError(f"epsilon must be > 0, got {self.epsilon}")
+        if self.window < 1:
+            raise ValueError(f"window must be >= 1, got {self.window}")
+
+
+def task_key(ep: Episode) -> str:
+    if ep.suite is not None and ep.task_id is not None:
+        return f"{ep.suite}/{ep.task_id}"
+    return ep.instruction
+
+
+def group_by_task(episodes: Sequence[Episode]) -> dict[str, list[Episode]]:
+    """Episodes grouped by task, tasks ordered by benchmark id (or first appearance)."""
+    groups: dict[str, list[Episode]] = {}
+    for ep in episodes:
+        groups.setdefault(task_key(ep), []).append(ep)
+
+    def order(k: str):
+        ep = groups[k][0]
+        return (ep.task_id if ep.task_id is not None else 10**9, k)
+
+    return {k: groups[k] for k in sorted(groups, key=order)}
+
+
+def segment_tasks(episodes: Sequence[Episode], config: MemoryConfig) -> list[TaskMemory]:
+    """Segmentation and alignment of every task (no prompts yet)."""
+    tasks = []
+    for key, eps in group_by_task(episodes).items():
+        for ep in eps:
+            ep.validate(f"task {key!r} episode {ep.episode_index}")
+        states = [ep.states.astype(np.float64) for ep in eps]
+        grip = [ep.gripper_qpos if ep.gripper_qpos is not None else ep.states[:, 6:8] for ep in eps]
+        try:
+            seg = segment_task(
+                states,
+                config.epsilon,
+                rule=config.reference_rule,
+                force_gripper=config.force_gripper,
+                gripper=grip,
+                band=config.band,
+                features=config.segmentation_features,
+            )
+        except ValueError as e:
+            raise ValueError(f"task {key!r}: segmentation failed: {e}") from e
+        have_true = all(ep.stages is not None for ep in eps)
+        tasks.append(
+            TaskMemory(
+                key=key,
+                instruction=eps[0].instruction,
+                states=[ep.states.astype(np.float32) for ep in eps],
+                actions=[ep.actions.astype(np.float32) for ep in eps],
+                labels=[np.asarray(lab, dtype=np.int64) for lab in seg.labels],
+                num_stages=int(seg.num_stages),
+                reference=int(seg.reference),
+                keyposes=np.asarray(seg.keyposes, dtype=np.int64),
+                suite=eps[0].suite,
+                task_id=eps[0].task_id,
+                episode_ids=[ep.episode_index for ep in eps],
+                true_stages=[ep.stages.astype(np.int64) for ep in eps] if have_true else None,
+            )
+        )
+    return tasks
+
+
+def build_memory(
+    policy: VLAPolicy,
+    episodes: Sequence[Episode],
+    out_dir: str | Path,
+    config: MemoryConfig = MemoryConfig(),
+    frames: FrameSet | None = None,
+    progress: bool = True,
+    extra_settings: dict | None = None,
+) -> MemoryLibrary:
+    """Build (or resume building) the memory library for ``policy`` from ``episodes`` (with images)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    grouped = group_by_task(episodes)
+    ordered = [ep for eps in grouped.values() for ep in eps]
+    tasks = segment_tasks(ordered, config)
+    t_seg = time.time() - t0
+    if frames is None:
+        frames = FrameSet.from_episodes(ordered, policy.config.image_size, policy.config.cameras)  # type: ignore[attr-defined]
+    if len(frames.episode_ids) != len(ordered) or any(
+        a != b.episode_index for a, b in zip(frames.episode_ids, ordered, strict=True)
+    ):
+        raise ValueError("frames must hold the same episodes in task order (build them from group_by_task)")
+    # per frame: the task position and the stage label of its episode
+    ep_task = np.concatenate([np.full(len(eps), t, dtype=np.int64) for t, eps in enumerate(grouped.values())])
+    ep_labels = [lab for t in tasks for lab in t.labels]
+    frame_task = ep_task[frames.episode]
+    frame_stage = np.concatenate(ep_labels)
+    assert len(frame_stage) == len(frames)
+
+    stages_per_task = tuple(t.num_stages for t in tasks)
+    prompts, tune_log = {}, {}
+    cache = PrefixCache(policy, frames, dtype=config.tune.cache_dtype, progress=progress) if config.tune.cache_prefix else None
+    for g in config.granularities:
+        lay = PromptLayout(g, stages_per_task)
+        index = lay.index(frame_task, frame_stage)
+        res = tune_prompts(
+            policy, frames, index, lay.num_prompts, config.tune, out_dir=out / "tuning" / g,
+            desc=f"tune {g} prompts ({lay.num_prompts})", progress=progress, cache=cache,
+        )
+        prompts[g] = res.prompts
+        tune_log[g] = {"num_prompts": lay.num_prompts, "seconds": round(res.seconds, 1), "log": res.log}
+    settings = {
+        "epsilon": config.epsilon,
+        "reference_rule": config.reference_rule,
+        "force_gripper": config.force_gripper,
+        "band": config.band,
+        "segmentation_features": config.segmentation_features.to_dict(),
+        "retrieval_features": config.retrieval_features.to_dict(),
+        "window": config.window,
+        "horizon": policy.action_horizon,
+        "state_layout": "eef_pos(3) axis_angle(3) gripper_qpos(2)",
+        "tune": asdict(config.tune),
+        "segmentation_seconds": round(t_seg, 2),
+        "frames": len(frames),
+    }
+    settings.update(extra_settings or {})
+    lib = MemoryLibrary(fingerprint=policy.fingerprint(), settings=settings, tasks=tasks, prompts=prompts)
+    lib.save(out)
+    (out / "tuning_log.json").write_text(json.dumps(tune_log, indent=1), encoding="utf-8")
+    return lib

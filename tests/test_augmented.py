@@ -1,0 +1,109 @@
+"""The memory-augmented wrapper on a real (tiny) policy and library."""
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import synthetic_episodes
+from mapvla.envs.base import Observation
+from mapvla.offline.build import MemoryConfig, build_memory
+from mapvla.offline.tuning import TuneConfig
+from mapvla.online.augmented import AugmentConfig, MemoryAugmentedPolicy
+from mapvla.online.ensemble import ensemble
+
+
+@pytest.fixture(scope="module")
+def setup(trained_tiny, tmp_path_factory):
+    eps = synthetic_episodes(n_episodes=6)
+    cfg = MemoryConfig(epsilon=0.05, window=4, tune=TuneConfig(steps=30, batch_size=8, lr=3e-2, warmup_steps=2))
+    lib = build_memory(trained_tiny.policy, eps, tmp_path_factory.mktemp("lib"), cfg, progress=False)
+    return trained_tiny.policy, lib, eps
+
+
+def obs_of(ep, t):
+    return Observation(
+        state=ep.states[t], instruction=ep.instruction, images={c: v[t] for c, v in ep.images.items()}
+    )
+
+
+@pytest.mark.parametrize("mode", ["base", "universal", "task", "stage", "mapvla"])
+def test_every_mode_runs(setup, mode):
+    policy, lib, eps = setup
+    agent = MemoryAugmentedPolicy(policy, lib, AugmentConfig(mode=mode))
+    ep = eps[0]
+    agent.reset(lib.tasks[0].key, seed=3)
+    for t in range(0, len(ep), 4):
+        for s in range(max(0, t - 3), t):
+            agent.observe(ep.states[s])
+        chunk = agent.act(obs_of(ep, t))
+        assert chunk.shape == (policy.action_horizon, 7) and np.all(np.isfinite(chunk))
+    if mode in ("stage", "mapvla"):
+        assert "stage" in agent.last_info and agent.last_info["retrieval_ms"] >= 0
+    if mode == "mapvla":
+        assert 0.0 <= agent.last_info["alpha"] <= 1.0
+
+
+def test_mapvla_is_the_blend_of_stage_and_base_under_the_same_noise(setup):
+    policy, lib, eps = setup
+    ep = eps[1]
+    key = lib.tasks[lib.task_position(ep.instruction)].key
+    out = {}
+    for mode in ("base", "stage", "mapvla"):
+        agent = MemoryAugmentedPolicy(policy, lib, AugmentConfig(mode=mode))
+        agent.reset(key, seed=11)
+        for t in range(6):
+            agent.observe(ep.states[t])
+        out[mode] = (agent.act(obs_of(ep, 6)), dict(agent.last_info))
+    ref_agent = MemoryAugmentedPolicy(policy, lib, AugmentConfig(mode="stage"))
+    ref_agent.reset(key, seed=11)
+    for t in range(6):
+        ref_agent.observe(ep.states[t])
+    ref_agent.act(obs_of(ep, 6))
+    r = ref_agent.retriever()
+    info = out["mapvla"][1]
+    a_ref = r.reference_actions(info["demo"], info["index"], policy.action_horizon)
+    expect, alpha = ensemble(out["stage"][0], out["base"][0], a_ref)
+    np.testing.assert_allclose(out["mapvla"][0], expect, atol=1e-5)
+    assert alpha == pytest.approx(info["alpha"], abs=1e-6)
+
+
+def test_zero_prompts_give_alpha_one_half(setup):
+    policy, lib, eps = setup
+    import copy
+
+    lib0 = copy.deepcopy(lib)
+    lib0.prompts = {g: torch.zeros_like(p) for g, p in lib.prompts.items()}
+    agent = MemoryAugmentedPolicy(policy, lib0, AugmentConfig(mode="mapvla"))
+    agent.reset(lib0.tasks[0].key, seed=0)
+    base = MemoryAugmentedPolicy(policy, None, AugmentConfig(mode="base"))
+    base.reset(None, seed=0)
+    o = obs_of(eps[0], 0)
+    np.testing.assert_allclose(agent.act(o), base.act(o), atol=1e-5)
+    assert agent.last_info["alpha"] == pytest.approx(0.5, abs=1e-6)
+
+
+def test_stage_moves_at_most_one_per_query_and_reset_clears(setup):
+    policy, lib, eps = setup
+    agent = MemoryAugmentedPolicy(policy, lib, AugmentConfig(mode="stage"))
+    ep = eps[0]
+    agent.reset(lib.tasks[0].key)
+    assert agent.stage == 0
+    prev = 0
+    for t in range(len(ep)):
+        agent.act(obs_of(ep, t))
+        assert abs(agent.stage - prev) <= 1
+        prev = agent.stage
+    assert agent.stage == lib.tasks[0].num_stages - 1  # replaying a demo ends in the last stage
+    agent.reset(lib.tasks[0].key)
+    assert agent.stage == 0 and agent.history == []
+
+
+def test_mode_errors(setup):
+    policy, lib, _ = setup
+    with pytest.raises(ValueError, match="needs a memory library"):
+        MemoryAugmentedPolicy(policy, None, AugmentConfig(mode="stage"))
+    with pytest.raises(ValueError, match="unknown mode"):
+        AugmentConfig(mode="oracle")
+    agent = MemoryAugmentedPolicy(policy, lib, AugmentConfig(mode="task"))
+    with pytest.raises(ValueError, match="needs the task"):
+        agent.reset(None)
