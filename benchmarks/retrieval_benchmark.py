@@ -51,7 +51,7 @@ from mapvla.offline import (  # noqa: E402
     select_reference,
     stage_agreement,
 )
-from mapvla.online import Retriever, stage_retrieval_accuracy  # noqa: E402
+from mapvla.online import DEFAULT_RETRIEVAL_FEATURES, Retriever, stage_retrieval_accuracy  # noqa: E402
 
 W = 10
 STEPS = 520
@@ -257,16 +257,20 @@ def latency_at(n_demos, demos, labels, probes, features, n_loop, rng):
         same_wm += got == (res.demo, res.index, res.stage)
     # the Python loop on a random subset of the same queries
     pick = rng.choice(len(queries), size=min(n_loop, len(queries)), replace=False)
-    loop, agree = [], 0
+    loop, loop_cpu, agree = [], [], 0
     for k in pick:
         win, stage = queries[k]
         wf = features.apply(win)
+        c0 = time.thread_time()
         t0 = time.perf_counter()
         ref = loop_query(feats, labs, wf, stage)
         loop.append(time.perf_counter() - t0)
+        loop_cpu.append(time.thread_time() - c0)
         agree += tuple(answers[k]) == ref
     stats = percentiles_ms(fast)
+    cpu_stats = percentiles_ms(fast_cpu)
     loop_stats = percentiles_ms(loop)
+    loop_cpu_stats = percentiles_ms(loop_cpu)
     k_stages = int(max(lab.max() for lab in labs)) + 1
     return {
         "demos": n_demos,
@@ -277,14 +281,16 @@ def latency_at(n_demos, demos, labels, probes, features, n_loop, rng):
         "window": W,
         "retriever_build_s": build_s,
         "retriever": stats,
-        "retriever_cpu_time": percentiles_ms(fast_cpu),
+        "retriever_cpu_time": cpu_stats,
         "retriever_all_candidates": percentiles_ms(fast_all),
         "retriever_all_candidates_cpu_time": percentiles_ms(fast_all_cpu),
         "window_matrix": percentiles_ms(matrix),
         "window_matrix_same_answer": same_wm / len(queries),
         "python_loop": loop_stats,
+        "python_loop_cpu_time": loop_cpu_stats,
         "python_loop_agrees": f"{agree}/{len(pick)}",
         "speedup_vs_loop_median": loop_stats["median_ms"] / stats["median_ms"],
+        "speedup_vs_loop_median_cpu_time": loop_cpu_stats["median_ms"] / cpu_stats["median_ms"],
         "target_median_ms": TARGET_MS,
         "meets_target": stats["median_ms"] < TARGET_MS,
     }
@@ -306,37 +312,38 @@ def main(argv=None) -> int:
     truth = [p[1] for p in pairs[:50]]
     probes = [p[0] for p in pairs[50:]]
 
-    # ---- segmentation + alignment, 50 demonstrations
-    t0 = time.perf_counter()
-    seg = segment_task(demos, args.epsilon, rule="medoid")
-    seg_medoid_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    seg_short = segment_task(demos, args.epsilon, rule="shortest")
-    seg_short_s = time.perf_counter() - t0
+    # ---- segmentation + alignment, 50 demonstrations (wall-clock and CPU time of this thread)
+    timings = {}
+
+    def timed(name, fn):
+        c0, t0 = time.thread_time(), time.perf_counter()
+        out = fn()
+        timings[name] = {"wall_s": time.perf_counter() - t0, "cpu_s": time.thread_time() - c0}
+        return out
+
+    seg = timed("segment_task_medoid", lambda: segment_task(demos, args.epsilon, rule="medoid"))
+    seg_short = timed("segment_task_shortest", lambda: segment_task(demos, args.epsilon, rule="shortest"))
     feats = [seg.settings.features.apply(d) for d in demos]
-    t0 = time.perf_counter()
-    select_reference(feats, "medoid")
-    medoid_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for i, f in enumerate(feats):
-        if i != seg.reference:
+    timed("select_reference_medoid", lambda: select_reference(feats, "medoid"))
+    timed(
+        "align_49",
+        lambda: [
             align_labels(f, feats[seg.reference], seg.labels[seg.reference])
-    align_s = time.perf_counter() - t0
+            for i, f in enumerate(feats)
+            if i != seg.reference
+        ],
+    )
     agreement = stage_agreement(truth, seg.labels, reference=seg.reference)
 
     # ---- retrieval latency (labels of the 38-demo memory come from its own segmentation)
     seg38 = segment_task(demos[:38], args.epsilon, rule="medoid")
     latency = {}
-    for name, feats_setting in (("all_8d", ALL_COLUMNS), ("default", None)):
+    for name, feats_setting in (("all_8d", ALL_COLUMNS), ("default", DEFAULT_RETRIEVAL_FEATURES)):
         rows = {}
         for n_demos, labs in ((38, seg38.labels), (50, seg.labels)):
-            f = (
-                feats_setting
-                if feats_setting is not None
-                else StateFeatures.from_groups(position=1.0, gripper=1.0)
+            rows[str(n_demos)] = latency_at(
+                n_demos, demos, labs, probes, feats_setting, args.loop_queries, rng
             )
-            lab_all = list(labs) + [None] * (50 - len(labs))
-            rows[str(n_demos)] = latency_at(n_demos, demos, lab_all, probes, f, args.loop_queries, rng)
         latency[name] = rows
 
     # ---- leave-one-out stage retrieval accuracy (synthetic: informative only)
@@ -366,10 +373,7 @@ def main(argv=None) -> int:
             "loop_queries": args.loop_queries,
         },
         "segmentation_50": {
-            "segment_task_medoid_s": seg_medoid_s,
-            "segment_task_shortest_s": seg_short_s,
-            "select_reference_medoid_s": medoid_s,
-            "align_49_s": align_s,
+            "timings": timings,
             "num_stages": seg.num_stages,
             "num_stages_shortest": seg_short.num_stages,
             "forced_gripper_events": len(seg.forced),
@@ -388,30 +392,56 @@ def main(argv=None) -> int:
     print(f"{result['date']}  {result['machine']['cpu_model']}  numpy {np.__version__}  1 thread")
     print(f"load average before/after: {load_before[0]:.2f} / {result['load_average_after'][0]:.2f}")
     print()
-    print("wall-clock per query (median, p99), CPU time of the query thread (p99), all candidates (median),")
-    print("stage-sorted window-matrix product (median), per-window Python loop (median), speed-up vs loop:")
+    print("per query, ms (wall = perf_counter, cpu = thread CPU time); all-cand = no stage restriction;")
     print(
-        f"{'features':10s} {'demos':>5s} {'cand':>6s} {'K':>3s} {'median ms':>10s} {'p99 ms':>8s} "
-        f"{'cpu p99':>8s} "
-        f"{'all-cand med':>12s} {'win-matrix med':>14s} {'loop med ms':>11s} {'speed-up':>8s} {'< 0.216':>7s}"
+        "win-matrix = stage-sorted window-matrix product; loop = per-window Python loop; x = loop / Retriever"
     )
+    cols = [
+        "features",
+        "demos",
+        "cand",
+        "K",
+        "wall med",
+        "wall p99",
+        "cpu med",
+        "cpu p99",
+        "all-cand",
+        "win-mat",
+        "loop wall",
+        "loop cpu",
+        "x wall",
+        "x cpu",
+        "<0.216",
+    ]
+    widths = [8, 5, 6, 3, 8, 8, 8, 8, 8, 8, 9, 9, 6, 6, 6]
+    print(" ".join(f"{c:>{w}s}" for c, w in zip(cols, widths, strict=True)))
     for name, rows in latency.items():
         for n, r in rows.items():
-            print(
-                f"{name:10s} {n:>5s} {r['candidates']:6d} {r['stages']:3d} "
-                f"{r['retriever']['median_ms']:10.4f} "
-                f"{r['retriever']['p99_ms']:8.4f} {r['retriever_cpu_time']['p99_ms']:8.4f} "
-                f"{r['retriever_all_candidates']['median_ms']:12.4f} "
-                f"{r['window_matrix']['median_ms']:14.4f} {r['python_loop']['median_ms']:11.2f} "
-                f"{r['speedup_vs_loop_median']:8.0f} {str(r['meets_target']):>7s}"
-            )
+            vals = [
+                name,
+                n,
+                str(r["candidates"]),
+                str(r["stages"]),
+                f"{r['retriever']['median_ms']:.4f}",
+                f"{r['retriever']['p99_ms']:.3f}",
+                f"{r['retriever_cpu_time']['median_ms']:.4f}",
+                f"{r['retriever_cpu_time']['p99_ms']:.3f}",
+                f"{r['retriever_all_candidates']['median_ms']:.4f}",
+                f"{r['window_matrix']['median_ms']:.4f}",
+                f"{r['python_loop']['median_ms']:.2f}",
+                f"{r['python_loop_cpu_time']['median_ms']:.2f}",
+                f"{r['speedup_vs_loop_median']:.0f}",
+                f"{r['speedup_vs_loop_median_cpu_time']:.0f}",
+                str(r["meets_target"]),
+            ]
+            print(" ".join(f"{v:>{w}s}" for v, w in zip(vals, widths, strict=True)))
     s = result["segmentation_50"]
     print()
-    print(
-        f"segmentation + alignment, 50 demos: medoid {s['segment_task_medoid_s']:.2f} s "
-        f"(reference choice {s['select_reference_medoid_s']:.2f} s, 49 alignments {s['align_49_s']:.2f} s), "
-        f"shortest {s['segment_task_shortest_s']:.2f} s; K = {s['num_stages']}"
-    )
+    tm = s["timings"]
+    print("segmentation + alignment, 50 demos of ~520 steps (wall s / CPU s):")
+    for name in ("segment_task_medoid", "segment_task_shortest", "select_reference_medoid", "align_49"):
+        print(f"  {name:24s} {tm[name]['wall_s']:7.2f} / {tm[name]['cpu_s']:7.2f}")
+    print(f"  K = {s['num_stages']} stages, {s['forced_gripper_events']} forced gripper events")
     ag = s["agreement_with_expert_stages"]
     print(
         f"agreement with expert stages: accuracy {ag['accuracy']:.3f}, ARI {ag['ari']:.3f}, "

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import os
 
 import numpy as np
 import pytest
@@ -236,33 +235,6 @@ def test_cli(tmp_path, capsys):
 # ----------------------------------------------------------------------------------------------- LIBERO
 @pytest.mark.libero
 @pytest.mark.skipif(not HAVE_LIBERO, reason="LIBERO is not installed")
-def test_libero_rerender_from_restored_state_matches_live_render(monkeypatch):
-    from mapvla.envs.libero.env import LiberoConfig, LiberoEnv
-
-    if "MUJOCO_EGL_DEVICE_ID" not in os.environ:  # robosuite fails on CUDA_VISIBLE_DEVICES=""
-        monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
-
-    env = LiberoEnv(LiberoConfig(task_id=0, image_size=32))
-    try:
-        env.reset(seed=11, render=False)
-        rng = np.random.default_rng(0)
-        states, live = [], []
-        for _ in range(4):
-            env.sim.forward()  # MuJoCo's step leaves body poses one substep behind qpos until forward()
-            states.append(env.get_sim_state())
-            live.append(env.render())
-            env.step(np.concatenate([rng.uniform(-0.5, 0.5, 6), [-1.0]]))
-        for k in (2, 0, 3):
-            env.set_sim_state(states[k])
-            again = env.render()
-            for cam in ("agentview", "wrist"):
-                np.testing.assert_array_equal(again[cam], live[k][cam])
-    finally:
-        env.close()
-
-
-@pytest.mark.libero
-@pytest.mark.skipif(not HAVE_LIBERO, reason="LIBERO is not installed")
 def test_libero_two_episode_collection(tmp_path):
     cfg = CollectConfig(
         out=str(tmp_path / "libero"),
@@ -285,3 +257,6 @@ def test_libero_two_episode_collection(tmp_path):
     assert ex["sim_states"].shape[0] == len(ep) and ex["sim_states"].dtype == np.float64
     np.testing.assert_allclose(ep.states[:, :3], ep.eef_pos, atol=1e-6)
     assert manifest["psnr_db"]["wrist"]["min"] > 30
+    # each episode's final state, rendered live and again after restoring it, gave identical images
+    check = manifest["rerender_check"]
+    assert (check["episodes_checked"], check["max_abs_diff"]) == (2, 0)

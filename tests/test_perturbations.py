@@ -181,16 +181,19 @@ def test_bad_image_is_reported():
         Defocus().apply_images({"agentview": np.zeros((8, 8, 3), np.float32)}, np.random.default_rng(0))
 
 
-def test_light_colour_tints_and_keeps_luminance():
+def test_light_colour_tints_like_a_filter():
     for tint in (COLD_TINT, WARM_TINT):
         c = light_colour(tint, 1.0)
-        assert float(c @ LUMA) == pytest.approx(1.0)
+        assert c.max() == pytest.approx(1.0)  # takes light away, never adds it
+        assert 0.5 < float(c @ LUMA) < 0.9
     cold, warm = light_colour(COLD_TINT, 1.0), light_colour(WARM_TINT, 1.0)
     assert cold[2] > cold[1] > cold[0]  # bluish
     assert warm[0] > warm[1] > warm[2]  # yellowish
     np.testing.assert_allclose(light_colour(COLD_TINT, 0.0), 1.0)
     half = light_colour(COLD_TINT, 0.5)
-    assert cold[2] > half[2] > 1.0
+    assert cold[0] < half[0] < 1.0
+    with pytest.raises(ValueError, match="black"):
+        light_colour((0, 0, 0), 1.0)
 
 
 def test_pixel_illumination_direction():

@@ -207,6 +207,10 @@ def test_bad_input():
     r = Retriever(demos, labels, 2, features=ALL_COLUMNS)
     with pytest.raises(ValueError, match=r"window must be \(2, 3\)"):
         r.query(np.zeros((3, 3)), 0)
+    with pytest.raises(ValueError, match="window: non-finite"):
+        r.query(np.full((2, 3), np.inf), 0)
+    with pytest.raises(ValueError, match="current_stage"):
+        r.query(np.zeros((2, 3)), None)
     with pytest.raises(ValueError, match="column 7 but the states have only 3"):
         Retriever(demos, labels, 2)  # default features need the 8-D state
     with pytest.raises(ValueError, match="window size"):

@@ -138,6 +138,13 @@ class LiberoBackend:
                 frames.setdefault(cam, []).append(img)
         return {c: np.stack(v) for c, v in frames.items()}
 
+    def live_frame(self) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """The current simulator state and its live render, to check re-rendering against. (``forward()``
+        first: MuJoCo's step leaves body poses one substep behind ``qpos``; restoring a state runs it too.)"""
+        state = self.env.get_sim_state()
+        self.env.sim.forward()
+        return state, self.env.render()
+
     def close(self) -> None:
         self.env.close()
 
@@ -197,7 +204,7 @@ def _close_quietly(backend) -> None:
 
 def run_attempt(job: dict) -> dict:
     """Run one attempt (in a worker process); stage the episode if it is kept. Returns the attempt record."""
-    t0 = time.time()
+    t0, c0 = time.time(), time.process_time()
     rec = {
         "task": job["task"],
         "attempt": job["attempt"],
@@ -238,6 +245,7 @@ def run_attempt(job: dict) -> dict:
             rec["success"] = False
             _drop_backend(job)
     rec["seconds"] = round(time.time() - t0, 3)
+    rec["cpu_seconds"] = round(time.process_time() - c0, 3)
     return rec
 
 
@@ -249,9 +257,16 @@ def _stage_episode(job: dict, backend, ep) -> dict:
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    t0 = time.time()
+    t0, c0 = time.time(), time.process_time()
+    probe = backend.live_frame() if hasattr(backend, "live_frame") else None
     images = backend.render(ep.sim_states)
-    t_render = time.time() - t0
+    rerender_diff = None
+    if probe is not None:  # the final state, rendered live and again after restoring: must be identical
+        again = backend.render([probe[0]])
+        rerender_diff = max(
+            int(np.abs(again[c][0].astype(int) - probe[1][c].astype(int)).max()) for c in again
+        )
+    t_render, c_render = time.time() - t0, time.process_time() - c0
     video = VideoConfig(**job["video"])
     quality = {}
     t0 = time.time()
@@ -287,7 +302,9 @@ def _stage_episode(job: dict, backend, ep) -> dict:
         "image_size": job["image_size"],
         "cameras": list(job["cameras"]),
         "psnr_db": quality,
+        "rerender_max_abs_diff": rerender_diff,
         "render_seconds": round(t_render, 3),
+        "render_cpu_seconds": round(c_render, 3),
         "encode_seconds": round(t_encode, 3),
     }
     with open(tmp / "episode.json", "w", encoding="utf-8") as f:
@@ -297,8 +314,10 @@ def _stage_episode(job: dict, backend, ep) -> dict:
     os.rename(tmp, final)
     return {
         "render_seconds": info["render_seconds"],
+        "render_cpu_seconds": info["render_cpu_seconds"],
         "encode_seconds": info["encode_seconds"],
         "psnr_db": quality,
+        "rerender_max_abs_diff": rerender_diff,
     }
 
 
@@ -666,6 +685,7 @@ def _manifest(out, saved, episodes, records, new_records, summary, config, wall_
         kept = [e for e in episodes if int(e["task"]) == t]
         succ = sum(1 for r in recs if r.get("success"))
         times = [r["seconds"] for r in recs if r.get("staged") and "seconds" in r]
+        cpu = [r["cpu_seconds"] for r in recs if r.get("staged") and "cpu_seconds" in r]
         tasks[str(t)] = {
             "instruction": kept[0]["instruction"] if kept else None,
             "target": int(saved["targets"][str(t)]),
@@ -676,11 +696,14 @@ def _manifest(out, saved, episodes, records, new_records, summary, config, wall_
             "success_rate": round(succ / len(recs), 4) if recs else None,
             "mean_frames": round(float(np.mean([e["frames"] for e in kept])), 1) if kept else None,
             "seconds_per_kept_episode": round(float(np.mean(times)), 2) if times else None,
+            "cpu_seconds_per_kept_episode": round(float(np.mean(cpu)), 2) if cpu else None,
         }
     staged_recs = [r for r in records if r.get("staged") and "seconds" in r]
     frames_rendered = sum(r.get("frames", 0) for r in staged_recs)
     render_s = sum(r.get("render_seconds", 0.0) for r in staged_recs)
+    render_cpu = sum(r.get("render_cpu_seconds", 0.0) for r in staged_recs)
     worker_s = sum(r.get("seconds", 0.0) for r in records)
+    worker_cpu = sum(r.get("cpu_seconds", 0.0) for r in records)
     n_ep, n_frames, nbytes = summary["episodes"], summary["frames"], summary["bytes"]
     prev = {}
     mpath = out / MANIFEST
@@ -721,9 +744,9 @@ def _manifest(out, saved, episodes, records, new_records, summary, config, wall_
             "assemble_seconds": round(t_assemble, 1),
             "worker_seconds_all_attempts": round(worker_s, 1),
             "worker_seconds_per_kept_episode": round(worker_s / n_ep, 2) if n_ep else None,
-            "render_ms_per_frame_all_cameras": round(1000 * render_s / frames_rendered, 1)
-            if frames_rendered
-            else None,
+            "worker_cpu_seconds_per_kept_episode": round(worker_cpu / n_ep, 2) if n_ep else None,
+            "render_ms_per_frame_all_cameras": _per(1000 * render_s, frames_rendered),
+            "render_cpu_ms_per_frame_all_cameras": _per(1000 * render_cpu, frames_rendered),
         },
         "size": {
             "episodes": n_ep,
@@ -733,8 +756,22 @@ def _manifest(out, saved, episodes, records, new_records, summary, config, wall_
             "bytes_per_frame": round(nbytes / n_frames, 1) if n_frames else None,
         },
         "psnr_db": summary.get("psnr_db"),
+        "rerender_check": _rerender_summary(episodes),
         "checksum_sha256": dataset_checksum(out),
         "runs": runs,
+    }
+
+
+def _per(total: float, n: int) -> float | None:
+    return round(total / n, 1) if n else None
+
+
+def _rerender_summary(episodes: list[dict]) -> dict:
+    diffs = [e["rerender_max_abs_diff"] for e in episodes if e.get("rerender_max_abs_diff") is not None]
+    return {
+        "what": "final state of each episode rendered live (after forward) vs after restoring it",
+        "episodes_checked": len(diffs),
+        "max_abs_diff": max(diffs) if diffs else None,
     }
 
 

@@ -977,6 +977,7 @@ class DemoDataset:
         self._rows = rows
         self._pos = {int(r["episode_index"]): i for i, r in enumerate(rows)}
         self.tasks = tasks
+        self._task_index = {t: i for i, t in sorted(tasks.items(), reverse=True)}  # first index of each text
         self._tables: OrderedDict[str, pa.Table] = OrderedDict()
         self._meta_cache: list[EpisodeMeta] | None = None
         mi = root / MAPVLA_INFO_PATH
@@ -1068,7 +1069,7 @@ class DemoDataset:
         idx = int(r["episode_index"])
         tasks = r.get("tasks") or []
         instruction = tasks[0] if tasks else ""
-        task_index = next((i for i, t in self.tasks.items() if t == instruction), -1)
+        task_index = self._task_index.get(instruction, -1)
         meta = {}
         if r.get(COL_META):
             try:

@@ -14,7 +14,7 @@ pattern) is fixed per episode and reproducible. :func:`get_perturbation` builds 
 name       what it does                                  ``strength`` (default)    where
 ========== ============================================= ========================= =====================
 none       nothing                                       (ignored)                 -
-smudge     soft, semi-opaque dirt blotches on the lens   peak blotch opacity (0.7) pixels, agentview
+smudge     soft, semi-opaque dirt blotches on the lens   peak opacity (0.85)       pixels, agentview
 defocus    out-of-focus lens: disk blur                  radius, px @128 px (2.5)  pixels, agentview
 gray_table the table's texture turned gray (keeps grain) blend to gray (1.0)       simulator (texture)
 cold       bluish light colour                           tint amount (1.0)         simulator (lights)
@@ -38,7 +38,7 @@ import numpy as np
 REFERENCE_WIDTH = 128
 
 #: Body names of the table (or desk) in LIBERO's scenes: kitchen and tabletop scenes ``table``, living
-#: room ``living_room_table`` / ``living_room_table_col`` (the visual mesh is in the latter), study
+#: room ``living_room_table`` (empty) / its child ``living_room_table_col`` (the visual mesh), study
 #: ``study_table``, coffee-table scenes ``coffee_table``. Floor scenes have no table.
 TABLE_BODIES: tuple[str, ...] = (
     "table",
@@ -48,7 +48,7 @@ TABLE_BODIES: tuple[str, ...] = (
     "coffee_table",
 )
 
-#: Rec. 709 luma weights: used to keep brightness when a colour is tinted or a texture is made gray.
+#: Rec. 709 luma weights (the brightness of a colour), used to turn a texture gray.
 LUMA = np.array([0.2126, 0.7152, 0.0722])
 
 
@@ -147,7 +147,7 @@ def _to_uint8(img: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------- smudge
-@dataclass
+@dataclass(eq=False)
 class Smudge(Perturbation):
     """A dirty lens: a few soft-edged, semi-opaque blotches of dirt or grease on the camera.
 
@@ -199,10 +199,9 @@ class Smudge(Perturbation):
 
     def _draw_blotches(self, rng: np.random.Generator) -> list[dict]:
         n = int(rng.integers(self.num_blotches[0], self.num_blotches[1] + 1))
+        mud, grease = np.array([0.32, 0.26, 0.18]), np.array([0.78, 0.77, 0.74])
         blotches = []
         for _ in range(n):
-            mud = np.array([0.32, 0.26, 0.18])
-            grease = np.array([0.78, 0.77, 0.74])
             u = rng.uniform()
             blotches.append(
                 {
@@ -277,7 +276,7 @@ class Smudge(Perturbation):
 
 
 # --------------------------------------------------------------------------------------- defocus
-@dataclass
+@dataclass(eq=False)
 class Defocus(Perturbation):
     """An out-of-focus lens: every pixel is spread over a disk (the defocus point-spread function).
 
@@ -360,6 +359,9 @@ def table_geoms(model) -> list[int]:
 def _texture_slice(model, tex: int) -> slice:
     n = int(model.tex_width[tex]) * int(model.tex_height[tex]) * int(model.tex_nchannel[tex])
     start = int(model.tex_adr[tex])
+    end = int(model.tex_adr[tex + 1]) if tex + 1 < model.ntex else len(model.tex_data)
+    if start + n > end:
+        raise PerturbationError(f"texture {tex}: {n} bytes expected, {end - start} stored")
     return slice(start, start + n)
 
 
@@ -377,7 +379,7 @@ def gray_texture(data: np.ndarray, nchannel: int, strength: float, gray: float, 
 
 
 # --------------------------------------------------------------------------------------- gray table
-@dataclass
+@dataclass(eq=False)
 class GrayTable(Perturbation):
     """The table's colour changed from the demonstrations: its texture turned gray in the simulator.
 
@@ -426,38 +428,41 @@ class GrayTable(Perturbation):
             nch = int(model.tex_nchannel[tex])
             model.tex_data[sl] = gray_texture(model.tex_data[sl], nch, self.strength, self.gray, self.grain)
         for ctx in _render_contexts(sim):  # textures already on the renderer are stale: upload again
-            ctx.gl_ctx.make_current()
+            if getattr(ctx, "gl_ctx", None) is not None:
+                ctx.gl_ctx.make_current()
             for tex in sorted(textures):
                 mujoco.mjr_uploadTexture(model, ctx.con, tex)
 
 
 # --------------------------------------------------------------------------------------- illumination
-#: Light colours at full strength (luminance normalised to 1 when applied): a bluish light, as from a
-#: high-colour-temperature (overcast sky, about 12000 K) source, and a yellowish one, as from a
-#: low-colour-temperature (tungsten, about 2700 K) source.
+#: Light colours at full strength. Cold: a clearly bluish light (bluer than overcast daylight); warm: a
+#: yellowish, tungsten-like light (about 3000 K). The brightest channel is 1: a coloured filter in front of
+#: the lamps, which takes light away and never adds it, so the scene also gets dimmer by the filter's luma
+#: (cold 0.67, warm 0.76). Normalising the luma to 1 instead would keep the brightness, but then the
+#: channels above 1 are clipped on the brightly lit kitchen table and its tint does not show.
 COLD_TINT = (0.52, 0.68, 1.0)
 WARM_TINT = (1.0, 0.72, 0.42)
 
 
 def light_colour(tint: Iterable[float], strength: float) -> np.ndarray:
-    """RGB gains of a light: white blended by ``strength`` towards ``tint``, luminance normalised to 1."""
+    """RGB gains of a light: white blended by ``strength`` towards ``tint``, scaled so the largest is 1."""
     c = 1.0 + strength * (np.asarray(tuple(tint), dtype=np.float64) - 1.0)
     c = np.clip(c, 0.0, None)
-    lum = float(c @ LUMA)
-    if lum <= 0:
-        raise ValueError(f"light colour {c} has no luminance (tint {tuple(tint)}, strength {strength})")
-    return c / lum
+    if c.max() <= 0:
+        raise ValueError(f"light colour {c} is black (tint {tuple(tint)}, strength {strength})")
+    return c / c.max()
 
 
-@dataclass
+@dataclass(eq=False)
 class Illumination(Perturbation):
     """Coloured illumination: the scene lit by a bluish (cold) or yellowish (warm) light.
 
     ``mode="lights"`` (default) multiplies the diffuse, ambient and specular colours of every light of the
     MuJoCo model and of the headlight by :func:`light_colour` at reset, so shading, highlights and every
-    object's colour respond as under a real coloured lamp. ``mode="pixels"`` instead applies the same
-    per-channel gains to the rendered images (in linear light, gamma 2.2), for environments without a
-    simulator; ``cameras`` then says which cameras (both by default, since light falls on the whole scene).
+    object's colour respond as under a real coloured lamp. ``mode="pixels"`` instead multiplies the
+    rendered pixel values by the same per-channel gains (as MuJoCo's lighting applies them), for
+    environments without a simulator; ``cameras`` then says which cameras (both by default, since light
+    falls on the whole scene). ``strength`` blends white (0) to the full tint (1); above 1 it extrapolates.
     """
 
     tint: tuple[float, float, float] = COLD_TINT
@@ -503,8 +508,7 @@ class Illumination(Perturbation):
                 continue
             img = images[cam]
             _check_image(cam, img)
-            lin = (img.astype(np.float32) / 255.0) ** 2.2 * gains
-            out[cam] = _to_uint8(255.0 * np.clip(lin, 0, 1) ** (1 / 2.2))
+            out[cam] = _to_uint8(img.astype(np.float32) * gains)
         return out
 
 

@@ -201,6 +201,8 @@ class Retriever:
         demos, labels = _check_task(demo_states, demo_labels, "Retriever")
         self.window = w = _check_window_size(window, "Retriever")
         self.features = features
+        self._cols = None if features.columns is None else list(features.columns)
+        self._scales = None if features.scales is None else np.asarray(features.scales)
         self.state_dim = demos[0].shape[1]
         self.lengths = [len(d) for d in demos]
         feats = [features.apply(d, f"Retriever: demo_states[{i}]") for i, d in enumerate(demos)]
@@ -283,30 +285,30 @@ class Retriever:
 
     def query(self, window, current_stage: int) -> RetrievalResult:
         """As :func:`retrieve` on this task's demonstrations (same result, ties included)."""
-        win = check_trajectory(window, "Retriever.query: window")
+        win = np.asarray(window, dtype=np.float64)
         w = self.window
         if win.shape != (w, self.state_dim):
             raise ValueError(
                 f"Retriever.query: window must be ({w}, {self.state_dim}) (W, state dim), got {win.shape}"
             )
+        if not np.isfinite(win).all():
+            raise ValueError("Retriever.query: window: non-finite value (NaN or inf)")
         stage = _check_stage(current_stage, "Retriever.query")
         block = self._blocks.get(stage, self._all)
-        q = self.features.apply(win, "Retriever.query: window")
+        q = win if self._cols is None else win[:, self._cols]  # as StateFeatures.apply, inlined
+        if self._scales is not None:
+            q = q * self._scales
         qc = q - self._mean
         prod = qc @ block.states_t  # (W, L): row r holds q_r . s for every strip row
         n_pos = len(block.half_norms)
         # x.q of the window starting at p is sum_r prod[r, p + r]: a view whose rows step by L + 1
-        diag = np.lib.stride_tricks.as_strided(
-            prod,
-            shape=(w, n_pos),
-            strides=(prod.strides[0] + prod.strides[1], prod.strides[1]),
-            writeable=False,
-        )
+        diag = np.ndarray((w, n_pos), dtype=np.float64, buffer=prod, strides=(prod.strides[0] + 8, 8))
         score = np.add.reduce(diag, axis=0)
         # score = x.q - |x|^2 / 2 = (|q|^2 - |x - q|^2) / 2, -inf where no candidate starts: largest wins
         score -= block.half_norms
         best = float(score.max())
-        qn = float(np.einsum("ij,ij->", qc, qc))
+        qflat = qc.reshape(-1)
+        qn = float(qflat @ qflat)
         margin = 4.0 * (w * qc.shape[1] + 4) * _EPS * (block.max_norm + qn)
         close = block.cand[np.flatnonzero(score >= best - margin)]
         close.sort()

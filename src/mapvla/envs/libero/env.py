@@ -54,6 +54,9 @@ def ensure_libero():
     os.environ.setdefault("MUJOCO_GL", "egl")
     if os.environ["MUJOCO_GL"] == "egl":
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+        # robosuite picks the EGL device from CUDA_VISIBLE_DEVICES and fails on an empty value (CPU-only runs)
+        if os.environ.get("CUDA_VISIBLE_DEVICES") == "" and not os.environ.get("MUJOCO_EGL_DEVICE_ID"):
+            os.environ["MUJOCO_EGL_DEVICE_ID"] = "0"
     import importlib.util
 
     spec = importlib.util.find_spec("libero")

@@ -37,7 +37,11 @@ GRIP_SITE = "gripper0_grip_site"
 def eef_mat(env: LiberoEnv) -> np.ndarray:
     """Orientation of the grip site (the frame the OSC controller servos). Its local x is the finger axis."""
     sim = env.sim
-    return np.asarray(sim.data.site_xmat[sim.model.site_name2id(GRIP_SITE)], dtype=np.float64).reshape(3, 3).copy()
+    return (
+        np.asarray(sim.data.site_xmat[sim.model.site_name2id(GRIP_SITE)], dtype=np.float64)
+        .reshape(3, 3)
+        .copy()
+    )
 
 
 def body_mat(env: LiberoEnv, name: str) -> np.ndarray:
@@ -287,7 +291,11 @@ def grasp_handle(
     the object's local x axis (across a handle that lies in its local y-z plane)."""
     speed = rng.uniform(0.7, 1.0)
     hover = rng.uniform(0.07, 0.11)
-    point = np.asarray(handle, dtype=np.float64) + [0.0, rng.uniform(-jitter, jitter), rng.uniform(-jitter, jitter)]
+    point = np.asarray(handle, dtype=np.float64) + [
+        0.0,
+        rng.uniform(-jitter, jitter),
+        rng.uniform(-jitter, jitter),
+    ]
     approach = np.concatenate([rng.uniform(-0.015, 0.015, 2), [0.0]])
     lift_z = lift + rng.uniform(-0.01, 0.03)
 
@@ -297,14 +305,24 @@ def grasp_handle(
     def heading(env):
         return yaw_of(body_mat(env, obj))
 
+    def rise(env):  # first clear whatever the gripper just let go of
+        p = eef_pos(env)
+        return np.array([p[0], p[1], max(p[2], at(env)[2] + hover)])
+
     return Stage(
         name,
         [
+            MovePose(rise, finger_angle, OPEN, max_speed=speed, tol=0.015, max_steps=40),
             MovePose(lambda e: at(e) + approach + [0, 0, hover], heading, OPEN, max_speed=speed, tol=0.012),
             MovePose(at, heading, OPEN, max_speed=0.5 * speed, tol=0.006, max_steps=70),
             Gripper(CLOSE, steps=int(rng.integers(10, 14))),
             MovePose(
-                lambda e: eef_pos(e) + [0, 0, lift_z], finger_angle, CLOSE, max_speed=speed, tol=0.02, max_steps=50
+                lambda e: eef_pos(e) + [0, 0, lift_z],
+                finger_angle,
+                CLOSE,
+                max_speed=speed,
+                tol=0.02,
+                max_steps=50,
             ),
         ],
     )
@@ -342,8 +360,10 @@ def place_held(
         off = offset(env)
         return memo["target"] - off + [0, 0, rel]
 
+    up = rng.uniform(0.08, 0.12)
+
     def retreat(env):
-        return eef_pos(env) + [0, 0, rng.uniform(0.06, 0.1)]
+        return eef_pos(env) + [0, 0, up]
 
     return Stage(
         name,
@@ -351,7 +371,7 @@ def place_held(
             MovePose(above, finger_angle, CLOSE, max_speed=speed, tol=0.015),
             MovePose(lowered, finger_angle, CLOSE, max_speed=0.5 * speed, tol=0.008, max_steps=70),
             Gripper(OPEN, steps=int(rng.integers(8, 12))),
-            MovePose(retreat, finger_angle, OPEN, max_speed=speed, tol=0.02, max_steps=40),
+            MovePose(retreat, finger_angle, OPEN, max_speed=speed, tol=0.01, max_steps=50),
         ],
     )
 
@@ -370,7 +390,9 @@ class StoveOnMokaPot(ScriptedExpert):
 
     def plan(self, env, rng: np.random.Generator) -> list[Stage]:
         def cook(env):
-            return site_pos(env, "flat_stove_1_cook_region") + np.concatenate([rng.uniform(-0.015, 0.015, 2), [0.0]])
+            return site_pos(env, "flat_stove_1_cook_region") + np.concatenate(
+                [rng.uniform(-0.015, 0.015, 2), [0.0]]
+            )
 
         burner_top = 0.025  # burner plate top above the cook region site
         return [
@@ -385,7 +407,11 @@ class StoveOnMokaPot(ScriptedExpert):
             ),
             grasp_handle(rng, obj="moka_pot_1", handle=MOKA_HANDLE, name="grasp moka pot"),
             place_held(
-                rng, obj="moka_pot_1", target=cook, release=burner_top + 0.066 + 0.012, name="place moka pot on stove"
+                rng,
+                obj="moka_pot_1",
+                target=cook,
+                release=burner_top + 0.066 + 0.012,
+                name="place moka pot on stove",
             ),
         ]
 
@@ -404,8 +430,8 @@ class BothMokaPotsOnStove(ScriptedExpert):
     def plan(self, env, rng: np.random.Generator) -> list[Stage]:
         jit = rng.uniform(-0.008, 0.008, 4)
         slots = {
-            "moka_pot_1": np.array([-0.042 + jit[0], 0.03 + jit[1], 0.0]),
-            "moka_pot_2": np.array([0.042 + jit[2], -0.03 + jit[3], 0.0]),
+            "moka_pot_1": np.array([-0.045 + jit[0], 0.035 + jit[1], 0.0]),
+            "moka_pot_2": np.array([0.045 + jit[2], -0.035 + jit[3], 0.0]),
         }
         release = 0.025 + 0.066 + 0.012
         stages = []
@@ -429,7 +455,9 @@ class BothMokaPotsOnStove(ScriptedExpert):
             which = ["first", "second"][i]
             stages.append(grasp_handle(rng, obj=pot, handle=MOKA_HANDLE, name=f"grasp {which} moka pot"))
             stages.append(
-                place_held(rng, obj=pot, target=slot, release=release, name=f"place {which} moka pot on stove")
+                place_held(
+                    rng, obj=pot, target=slot, release=release, name=f"place {which} moka pot on stove"
+                )
             )
         return stages
 

@@ -120,9 +120,18 @@ def wrap_half_turn(angle: float) -> float:
     return float((angle + np.pi / 2) % np.pi - np.pi / 2)
 
 
-def closing_yaw(direction: Vec) -> float:
-    """Top-down yaw (in [-pi/2, pi/2)) at which the fingers close along the horizontal ``direction``."""
-    return wrap_half_turn(float(np.arctan2(direction[1], direction[0])) - np.pi / 2)
+#: Top-down yaws the wrist reaches comfortably (its last joint starts near the middle of its range).
+YAW_RANGE = (-2.4, 1.9)
+
+
+def closing_yaw(direction: Vec, near: float | None = None) -> float:
+    """Top-down yaw at which the fingers close along the horizontal ``direction``: in [-pi/2, pi/2), or,
+    given ``near``, the equivalent yaw (half turns apart) within :data:`YAW_RANGE` closest to ``near``."""
+    yaw = wrap_half_turn(float(np.arctan2(direction[1], direction[0])) - np.pi / 2)
+    if near is None:
+        return yaw
+    options = [y for y in (yaw - np.pi, yaw, yaw + np.pi) if YAW_RANGE[0] <= y <= YAW_RANGE[1]]
+    return float(min(options, key=lambda y: abs(y - near)))
 
 
 def eef_mat(env: LiberoEnv) -> Vec:
@@ -464,7 +473,8 @@ def grasp_stage(
     """Approach ``grasp_point`` from above (turned to ``yaw`` on the way), descend, close, lift by ``lift``.
 
     With ``clear_of`` (the grasped object's name) the approach point is raised above the other objects
-    around the grasp point, so the fingers do not come down on a tall neighbour.
+    around the grasp point, so the fingers do not come down on a tall neighbour. The approach point is
+    re-evaluated at every step (objects may still be settling when an episode starts).
 
     ``grasp_point(env)`` is where the gripper site should be when the fingers close; it is evaluated at the
     start of each primitive (so it follows an object nudged on the way). Randomised per episode: a small
@@ -476,8 +486,12 @@ def grasp_stage(
     lift_h = lift + rng.uniform(-0.01, 0.03)
     memo: dict[str, Vec] = {}
 
-    def rot() -> Orient | None:
-        return None if yaw is None else yaw_orient(yaw)
+    def rot(track: bool = False) -> Orient | None:
+        if yaw is None:
+            return None
+        o = yaw_orient(yaw)
+        o.track = track
+        return o
 
     def above(env):
         p = grasp_point(env) + off + appr + [0, 0, hov]
@@ -501,9 +515,10 @@ def grasp_stage(
                 gain=style.gain,
                 max_speed=style.speed,
                 tol=0.015,
-                rotation=rot(),
+                rotation=rot(track=True),
                 rot_tol=None if yaw is None else rot_tol,
                 max_steps=150,
+                track=True,
             ),
             MoveTo(
                 at,
@@ -511,7 +526,7 @@ def grasp_stage(
                 gain=style.gain,
                 max_speed=descend_speed * style.speed,
                 tol=0.008,
-                max_steps=80,
+                max_steps=120,
                 rotation=rot(),
             ),
             Gripper(CLOSE, steps=int(rng.integers(*close_steps))),

@@ -47,7 +47,9 @@ def machine_description() -> str:
 
 def code_version() -> str:
     try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5)
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5
+        )
         return out.stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
@@ -98,7 +100,9 @@ def main(argv: list[str] | None = None) -> None:
         entry = measure_task(a.suite, t, a.trials, a.seed)
         entry["wall_seconds"] = round(time.time() - t0, 1)
         entry["date"] = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d")
-        entry["command"] = "python -m mapvla.envs.libero.experts.measure " + " ".join(sys.argv[1:] if argv is None else argv)
+        entry["command"] = "python -m mapvla.envs.libero.experts.measure " + " ".join(
+            sys.argv[1:] if argv is None else argv
+        )
         entry["code_version"] = code_version()
         data["tasks"][str(t)] = entry
         data["suite"] = a.suite
@@ -112,7 +116,9 @@ def main(argv: list[str] | None = None) -> None:
         with open(tmp, "w", encoding="utf-8") as f:
             json.dump(data, f, indent=2)
         os.replace(tmp, a.out)
-        print(f"task {t}: {entry['successes']}/{entry['trials']} mean steps {entry['mean_steps']}", flush=True)
+        print(
+            f"task {t}: {entry['successes']}/{entry['trials']} mean steps {entry['mean_steps']}", flush=True
+        )
 
 
 if __name__ == "__main__":

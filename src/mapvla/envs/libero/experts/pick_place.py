@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from mapvla.envs.libero.experts.base import (
@@ -9,9 +11,11 @@ from mapvla.envs.libero.experts.base import (
     Stage,
     Style,
     Vec,
+    body_mat,
     body_pos,
     choose_grasp,
     closing_yaw,
+    eef_yaw,
     grasp_stage,
     pick_and_place,
     place_stage,
@@ -93,7 +97,10 @@ OPEN_GAP = 0.076  # distance between the open finger pads
 class BoxGrasp:
     """Top-down grasp of a box-shaped object across its narrow side, chosen to keep the open gripper clear
     of neighbours: the grasp may slide along either horizontal axis and turn by up to ``max_turn`` (rad)
-    while the box still fits between the fingers. ``point`` and ``yaw`` share one plan per simulator time."""
+    while the box still fits between the fingers. ``point`` and ``yaw`` share one plan, made again when
+    ``replan_s`` of simulated time have passed."""
+
+    replan_s = 0.2
 
     def __init__(self, obj: str, dz: float = 0.002, max_turn: float = 0.35):
         self.obj, self.dz, self.max_turn = obj, dz, max_turn
@@ -102,7 +109,7 @@ class BoxGrasp:
 
     def plan(self, env) -> tuple[Vec, Vec]:
         t = float(env.sim.data.time)
-        if self._plan is not None and self._time == t:
+        if self._plan is not None and self._time is not None and 0.0 <= t - self._time < self.replan_s:
             return self._plan
         centre, axes, half = box_geom(env, self.obj)
         horizontal = sorted((i for i in range(3) if abs(axes[2, i]) < 0.7), key=lambda k: half[k])
@@ -131,7 +138,100 @@ class BoxGrasp:
         return self.plan(env)[0]
 
     def yaw(self, env) -> float:
-        return closing_yaw(self.plan(env)[1])
+        return closing_yaw(self.plan(env)[1], near=eef_yaw(env))
+
+
+@dataclass(frozen=True)
+class MugShape:
+    """A mug in its body frame: cup centre (x, y), rim radius (to the middle of the wall), rim height above
+    the body origin, and the horizontal direction of the handle. Read off the collision geoms."""
+
+    centre: tuple[float, float]
+    radius: float
+    top: float
+    handle: tuple[float, float]
+
+
+MUGS = {
+    "porcelain_mug": MugShape(centre=(0.015, 0.0), radius=0.041, top=0.109, handle=(-1.0, 0.0)),
+    "white_yellow_mug": MugShape(centre=(-0.018, 0.0), radius=0.042, top=0.103, handle=(1.0, 0.0)),
+}
+
+
+def mug_shape(obj: str) -> MugShape:
+    kind = obj.rsplit("_", 1)[0]
+    if kind not in MUGS:
+        raise KeyError(f"no rim geometry for mug {obj!r}; known mugs: {sorted(MUGS)}")
+    return MUGS[kind]
+
+
+class MugGrasp:
+    """Top-down grasp of a mug's rim, one finger inside the cup, closing radially. The rim point is chosen
+    within ``spread`` (rad) of the side opposite the handle, keeping the open gripper clear of neighbours.
+    ``depth``: how far below the rim the gripper site closes."""
+
+    replan_s = 0.2
+
+    def __init__(self, obj: str, depth: float = 0.016, spread: float = 1.2):
+        self.obj, self.shape, self.depth, self.spread = obj, mug_shape(obj), depth, spread
+        self._time: float | None = None
+        self._plan: tuple[Vec, Vec] | None = None
+
+    def cup_centre(self, env) -> Vec:
+        rot = body_mat(env, self.obj)
+        return body_pos(env, self.obj) + rot @ [*self.shape.centre, 0.0]
+
+    def plan(self, env) -> tuple[Vec, Vec]:
+        t = float(env.sim.data.time)
+        if self._plan is not None and self._time is not None and 0.0 <= t - self._time < self.replan_s:
+            return self._plan
+        rot = body_mat(env, self.obj)
+        centre = self.cup_centre(env)
+        handle = rot @ [*self.shape.handle, 0.0]
+        away = float(np.arctan2(-handle[1], -handle[0]))
+        top = body_pos(env, self.obj)[2] + self.shape.top
+        cands = []
+        for phi in np.linspace(-self.spread, self.spread, 9):
+            u = np.array([np.cos(away + phi), np.sin(away + phi), 0.0])
+            p = centre + self.shape.radius * u
+            p[2] = top - self.depth
+            cands.append((p, u, 0.004 * abs(phi)))
+        self._plan = choose_grasp(env, self.obj, cands)
+        self._time = t
+        return self._plan
+
+    def point(self, env) -> Vec:
+        return self.plan(env)[0]
+
+    def yaw(self, env) -> float:
+        return closing_yaw(self.plan(env)[1], near=eef_yaw(env))
+
+
+def mug_on_plate(env, mug: str, label: str, plate: str, plate_label: str, rng, style: Style) -> list[Stage]:
+    """Grasp a mug by its rim and set it down centred on a plate (LIBERO's ``On`` wants the mug's body
+    origin within 3 cm of the plate's, the mug touching the plate)."""
+    g = MugGrasp(mug)
+
+    def plate_centre(env):
+        return body_pos(env, plate) + [0, 0, PLATE_TOP]
+
+    return [
+        grasp_stage(f"grasp {label}", g.point, rng, style, yaw=g.yaw, lift=0.10, clear_of=mug, hover=0.08),
+        place_stage(
+            f"put {label} on {plate_label}",
+            lambda env: body_pos(env, mug),
+            plate_centre,
+            rng,
+            style,
+            carry=0.14,
+            release=0.012,
+            jitter_xy=0.008,
+        ),
+    ]
+
+
+#: Top of a plate's flat centre above its body origin.
+PLATE_TOP = 0.006
 
 
 #: Basket geometry above its body origin: top of the bottom panel, top of the rim.
@@ -201,3 +301,50 @@ class SoupAndCreamCheeseInBasket(ScriptedExpert):
         return into_basket(
             env, "alphabet_soup_1", "alphabet soup", side, rng, style, can_grasp("alphabet_soup_1")
         ) + into_basket(env, "cream_cheese_1", "cream cheese", -side, rng, style, box_grasp("cream_cheese_1"))
+
+
+@register
+class MugsOnPlates(ScriptedExpert):
+    """Task 4: put the white mug on the left plate and the yellow and white mug on the right plate."""
+
+    task_id = 4
+
+    def plan(self, env, rng: np.random.Generator) -> list[Stage]:
+        style = Style.draw(rng)
+        return mug_on_plate(env, "porcelain_mug_1", "white mug", "plate_1", "left plate", rng, style) + (
+            mug_on_plate(
+                env, "white_yellow_mug_1", "yellow and white mug", "plate_2", "right plate", rng, style
+            )
+        )
+
+
+@register
+class MugOnPlatePuddingRight(ScriptedExpert):
+    """Task 6: put the white mug on the plate and the chocolate pudding to the right of the plate."""
+
+    task_id = 6
+
+    def plan(self, env, rng: np.random.Generator) -> list[Stage]:
+        style = Style.draw(rng)
+        obj = "chocolate_pudding_1"
+        g = BoxGrasp(obj)
+        half_h = box_half_height(env, obj)
+
+        def right_of_plate(env):
+            # the region is a 10 cm square on the table: aim a little past its middle, away from the plate
+            c = site_pos(env, "living_room_table_plate_right_region")
+            return np.array([c[0], c[1] + 0.012, body_pos(env, "plate_1")[2] - 0.002 + half_h])
+
+        return mug_on_plate(env, "porcelain_mug_1", "white mug", "plate_1", "plate", rng, style) + [
+            grasp_stage("grasp chocolate pudding", g.point, rng, style, yaw=g.yaw, lift=0.10, clear_of=obj),
+            place_stage(
+                "put chocolate pudding right of plate",
+                lambda env: box_centre(env, obj),
+                right_of_plate,
+                rng,
+                style,
+                carry=0.12,
+                release=0.012,
+                jitter_xy=0.01,
+            ),
+        ]

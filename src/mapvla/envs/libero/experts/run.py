@@ -85,6 +85,7 @@ def run_expert(
             after += 1
             if after >= 30:
                 break
+
     def arr(key, shape, dtype=np.float32):
         return np.asarray(rec[key], dtype=dtype) if rec[key] else np.zeros((0, *shape), dtype=dtype)
 

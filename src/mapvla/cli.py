@@ -1,0 +1,195 @@
+"""The ``mapvla`` command line.
+
+    mapvla run --preset demo                  # the whole pipeline, short (committed policy + memory)
+    mapvla run --preset default               # every experiment of the paper at this machine's size
+    mapvla collect --tasks 0 1 --demos-per-task 40 --out data/libero10
+    mapvla train --data data/libero10 --out runs/x/policy
+    mapvla build-memory --policy runs/x/policy/checkpoint --data data/libero10 --out runs/x/memory
+    mapvla evaluate --policy ... --library ... --modes base mapvla --out runs/x/eval
+    mapvla report --main runs/x/eval/main --out runs/x/report
+    mapvla experts --tasks 0 1 2 --trials 50
+    mapvla diagnose --library runs/x/memory
+
+Configs are dataclasses; every field can be overridden, e.g. ``--train.steps 2000 --policy.width 96``
+(see ``mapvla <command> --help``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from mapvla.config import add_dataclass_args, dataclass_from_args
+
+
+def _policy_train_args(p: argparse.ArgumentParser) -> None:
+    from mapvla.policies.pi0tiny.configuration import Pi0TinyConfig
+    from mapvla.policies.pi0tiny.training import TrainConfig
+
+    add_dataclass_args(p, Pi0TinyConfig, "policy")
+    add_dataclass_args(p, TrainConfig, "train")
+
+
+def cmd_train(a: argparse.Namespace) -> None:
+    from mapvla.data.lerobot import open_dataset
+    from mapvla.experiments.pipeline import select_episodes
+    from mapvla.policies.pi0tiny.configuration import Pi0TinyConfig
+    from mapvla.policies.pi0tiny.training import TrainConfig, train_policy
+
+    pcfg = dataclass_from_args(Pi0TinyConfig, a, "policy")
+    tcfg = dataclass_from_args(TrainConfig, a, "train")
+    ds = open_dataset(a.data)
+    tasks = tuple(a.tasks) if a.tasks else tuple(sorted({m.task_id for m in ds.iter_meta()}))
+    ids = select_episodes(ds, tasks, a.demos_per_task)
+    frames = ds.load_frames(ids, image_size=pcfg.image_size, cameras=pcfg.cameras, progress=True)
+    info = {"dataset": str(Path(a.data)), "episodes": len(ids), "frames": len(frames), "tasks": list(tasks),
+            "demos_per_task": a.demos_per_task, "command": " ".join(sys.argv)}
+    train_policy(frames, a.out, pcfg, tcfg, resume=not a.no_resume, extra_info=info)
+    print(f"checkpoint: {Path(a.out) / 'checkpoint'}")
+
+
+def cmd_build_memory(a: argparse.Namespace) -> None:
+    from mapvla.data.lerobot import open_dataset
+    from mapvla.experiments.pipeline import select_episodes
+    from mapvla.offline.build import MemoryConfig, build_memory
+    from mapvla.policies import load_policy
+
+    mcfg = dataclass_from_args(MemoryConfig, a, "memory")
+    policy = load_policy(a.policy, device="cpu")
+    ds = open_dataset(a.data)
+    tasks = tuple(a.tasks) if a.tasks else tuple(sorted({m.task_id for m in ds.iter_meta()}))
+    ids = select_episodes(ds, tasks, a.demos_per_task)
+    episodes = [ds.episode(i, images=True, image_size=policy.config.image_size) for i in ids]
+    lib = build_memory(policy, episodes, a.out, mcfg, extra_settings={"dataset": str(a.data), "command": " ".join(sys.argv)})
+    print(f"memory library: {a.out} ({len(lib.tasks)} tasks, prompts: "
+          + ", ".join(f"{g} {tuple(p.shape)}" for g, p in lib.prompts.items()) + ")")
+
+
+def cmd_evaluate(a: argparse.Namespace) -> None:
+    from mapvla.eval.runner import Protocol, Variant, evaluate, summarize, variant_mean
+
+    proto = dataclass_from_args(Protocol, a, "protocol")
+    variants = []
+    for pert in a.perturbations:
+        for m in a.modes:
+            name = m if pert == "none" else f"{m}@{pert}"
+            variants.append(Variant(name, a.policy, m, None if m == "base" else a.library, pert, a.temperature))
+    if any(v.library is None and v.mode != "base" for v in variants):
+        raise SystemExit("modes other than 'base' need --library")
+    eps = evaluate(variants, proto, a.out, workers=a.workers)
+    for v, cells in summarize(eps).items():
+        mean, std, _ = variant_mean(cells)
+        print(f"{v:24s} success {100 * mean:5.1f}% ± {100 * std:.1f} over {sum(c.trials for c in cells.values())} episodes")
+
+
+def cmd_report(a: argparse.Namespace) -> None:
+    from mapvla.experiments.report import write_report
+
+    sections = {k: getattr(a, k) for k in ("main", "perturbations", "fewshot") if getattr(a, k)}
+    write_report(a.out, sections, " ".join(["mapvla"] + sys.argv[1:]))
+    print(f"report: {Path(a.out) / 'report.md'}")
+
+
+def cmd_run(a: argparse.Namespace) -> None:
+    from mapvla.experiments.pipeline import PRESETS, RunConfig, run
+
+    base = PRESETS[a.preset]
+    cfg = dataclass_from_args(RunConfig, a, "run", base)
+    run(cfg, " ".join(["mapvla"] + sys.argv[1:]))
+
+
+def cmd_diagnose(a: argparse.Namespace) -> None:
+    from mapvla.experiments.diagnostics import retrieval_accuracy, segmentation_agreement
+    from mapvla.offline.library import MemoryLibrary
+
+    lib = MemoryLibrary.load(a.library)
+    out = {"segmentation": segmentation_agreement(lib), "retrieval": retrieval_accuracy(lib)}
+    print(json.dumps(out, indent=2))
+    if a.out:
+        Path(a.out).write_text(json.dumps(out, indent=2), encoding="utf-8")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="mapvla", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    s = sub.add_parser("run", help="the whole pipeline: collect, train, build memory, evaluate, report")
+    from mapvla.experiments.pipeline import PRESETS, RunConfig
+
+    s.add_argument("--preset", choices=sorted(PRESETS), default="demo", help="starting configuration (default: demo)")
+    add_dataclass_args(s, RunConfig, "run")
+    s.set_defaults(func=cmd_run)
+
+    sub.add_parser("collect", help="collect expert demonstrations (see mapvla collect --help)", add_help=False)
+    sub.add_parser("experts", help="measure the scripted experts over the evaluation init states", add_help=False)
+    sub.add_parser("convert-hdf5", help="convert LIBERO HDF5 demo files to a LeRobot v3.0 dataset", add_help=False)
+
+    s = sub.add_parser("train", help="train the built-in pi0-style base policy on a dataset")
+    s.add_argument("--data", required=True, help="LeRobot v3.0 dataset folder")
+    s.add_argument("--out", required=True, help="run folder (checkpoint/, train_state/, log.jsonl, loss.png)")
+    s.add_argument("--tasks", type=int, nargs="*", help="benchmark task ids to train on (default: all)")
+    s.add_argument("--demos-per-task", type=int, default=None, help="first N demos of each task (few-shot)")
+    s.add_argument("--no-resume", action="store_true", help="start over even if the run folder has a state")
+    _policy_train_args(s)
+    s.set_defaults(func=cmd_train)
+
+    s = sub.add_parser("build-memory", help="segment, align and tune prompts; write the memory library")
+    s.add_argument("--policy", required=True, help="policy checkpoint folder")
+    s.add_argument("--data", required=True, help="LeRobot v3.0 dataset folder")
+    s.add_argument("--out", required=True, help="memory library folder")
+    s.add_argument("--tasks", type=int, nargs="*")
+    s.add_argument("--demos-per-task", type=int, default=None)
+    from mapvla.offline.build import MemoryConfig
+
+    add_dataclass_args(s, MemoryConfig, "memory")
+    s.set_defaults(func=cmd_build_memory)
+
+    s = sub.add_parser("evaluate", help="evaluate policy variants on a suite (parallel, resumable)")
+    s.add_argument("--policy", required=True)
+    s.add_argument("--library", default=None)
+    s.add_argument("--modes", nargs="+", default=["base", "mapvla"], choices=["base", "universal", "task", "stage", "mapvla"])
+    s.add_argument("--perturbations", nargs="+", default=["none"])
+    s.add_argument("--temperature", type=float, default=1.0)
+    s.add_argument("--workers", type=int, default=2)
+    s.add_argument("--out", required=True, help="evaluation folder (episodes.jsonl is appended to)")
+    from mapvla.eval.runner import Protocol
+
+    add_dataclass_args(s, Protocol, "protocol")
+    s.set_defaults(func=cmd_evaluate)
+
+    s = sub.add_parser("report", help="write report.md, experiment.json and plots from evaluation folders")
+    s.add_argument("--main")
+    s.add_argument("--perturbations")
+    s.add_argument("--fewshot")
+    s.add_argument("--out", required=True)
+    s.set_defaults(func=cmd_report)
+
+    s = sub.add_parser("diagnose", help="segmentation agreement and stage-retrieval accuracy of a library")
+    s.add_argument("--library", required=True)
+    s.add_argument("--out")
+    s.set_defaults(func=cmd_diagnose)
+    return p
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    passthrough = {
+        "collect": "mapvla.data.collect",
+        "experts": "mapvla.envs.libero.experts.measure",
+        "convert-hdf5": "mapvla.data.hdf5",
+    }
+    if argv and argv[0] in passthrough:
+        import importlib
+
+        importlib.import_module(passthrough[argv[0]]).main(argv[1:])
+        return
+    args = build_parser().parse_args(argv)
+    args.func(args)
+
+
+if __name__ == "__main__":
+    main()

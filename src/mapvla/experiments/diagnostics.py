@@ -1,0 +1,108 @@
+"""Diagnostics a researcher needs to trust a MAP-VLA result.
+
+- :func:`retrieval_accuracy`: how well online retrieval recovers stages, leave one demonstration out, against
+  the aligned labels and against the experts' own sub-goal annotations;
+- :func:`segmentation_agreement`: how well RDP + DTW stages match the expert's sub-goals;
+- :func:`record_videos`: rollouts with the current stage and alpha drawn on every frame, for a success and a
+  failure.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from mapvla.offline.library import MemoryLibrary
+from mapvla.offline.segmentation import StateFeatures, stage_agreement
+from mapvla.online.retrieval import DEFAULT_RETRIEVAL_FEATURES, stage_retrieval_accuracy
+
+
+def retrieval_accuracy(library: MemoryLibrary, features: StateFeatures | None = None, window: int | None = None) -> dict:
+    feats = features
+    if feats is None:
+        d = library.settings.get("retrieval_features")
+        feats = StateFeatures.from_dict(d) if d else DEFAULT_RETRIEVAL_FEATURES
+    w = int(window or library.settings.get("window", 10))
+    out = {}
+    for t in library.tasks:
+        if t.num_demos < 2:
+            continue
+        acc = stage_retrieval_accuracy(
+            t.states, t.labels, w, features=feats, true_stages=t.true_stages, reference=t.reference
+        )
+        out[t.key] = acc.to_dict()
+    return out
+
+
+def segmentation_agreement(library: MemoryLibrary) -> dict:
+    out = {}
+    for t in library.tasks:
+        if t.true_stages is None:
+            continue
+        a = stage_agreement(t.true_stages, t.labels, reference=t.reference)
+        out[t.key] = {
+            "num_stages": t.num_stages,
+            "expert_stages": a.num_expert_stages,
+            "accuracy": a.accuracy,
+            "ari": a.ari,
+            "boundary_error_frames": a.boundary_error,
+        }
+    return out
+
+
+def _overlay(img: np.ndarray, lines: list[str], scale: int = 3) -> np.ndarray:
+    from PIL import Image, ImageDraw
+
+    big = Image.fromarray(img).resize((img.shape[1] * scale, img.shape[0] * scale), Image.NEAREST)
+    draw = ImageDraw.Draw(big)
+    y = 4
+    for line in lines:
+        draw.rectangle([2, y - 1, 8 + 7 * len(line), y + 12], fill=(0, 0, 0))
+        draw.text((5, y), line, fill=(255, 255, 255))
+        y += 14
+    return np.asarray(big)
+
+
+def record_videos(policy_ck, library_dir, protocol, out_dir, count: int = 2, max_trials: int = 6) -> list[dict]:
+    """Record MAP-VLA rollouts until a success and a failure are found (``count`` videos at most)."""
+    from mapvla.data.lerobot import encode_video
+    from mapvla.envs.libero.env import LiberoConfig, LiberoEnv
+    from mapvla.eval.rollout import run_episode
+    from mapvla.online.augmented import AugmentConfig, MemoryAugmentedPolicy
+    from mapvla.policies import load_policy
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    policy = load_policy(policy_ck, device="cpu")
+    library = MemoryLibrary.load(library_dir, fingerprint=policy.fingerprint())
+    agent = MemoryAugmentedPolicy(policy, library, AugmentConfig(mode="mapvla"))
+    wanted = {True: count >= 1, False: count >= 2}
+    made = []
+    for task in protocol.tasks:
+        if not any(wanted.values()):
+            break
+        env = LiberoEnv(LiberoConfig(suite=protocol.suite, task_id=task, image_size=protocol.image_size))
+        try:
+            for trial in range(max_trials):
+                frames: list = []
+                res = run_episode(env, agent, task=task, init_state=trial, seed=protocol.seeds[0], replan=protocol.replan,
+                                  video=frames)
+                if not wanted.get(res.success):
+                    continue
+                wanted[res.success] = False
+                rendered = []
+                for step, (imgs, info) in enumerate(frames):
+                    tile = np.concatenate([imgs["agentview"], imgs["wrist"]], axis=1)
+                    lines = [f"task {task} step {step}", f"stage {info.get('stage', '-')}"]
+                    if "alpha" in info:
+                        lines.append(f"alpha {info['alpha']:.2f}")
+                    rendered.append(_overlay(tile, lines))
+                name = f"rollout_task{task}_trial{trial}_{'success' if res.success else 'failure'}.mp4"
+                encode_video(np.stack(rendered), out / name)
+                made.append({"file": name, "task": task, "trial": trial, "success": res.success, "steps": res.steps})
+                if not any(wanted.values()):
+                    break
+        finally:
+            env.close()
+    return made

@@ -1,0 +1,224 @@
+"""The whole pipeline, chained: collect -> train the base policy -> build the memory -> evaluate -> report.
+
+Each step reuses what already exists in the work folder (or what the config points at: an existing
+dataset, base checkpoint or memory library) and resumes what was interrupted. Presets:
+
+- ``demo``: the committed base policy and memory library, a few libero_10 tasks, base vs MAP-VLA, a small
+  report (about 20 minutes on 2 cores, most of it simulation);
+- ``default``: the experiments of the paper at the size this machine affords (the protocol is printed in
+  every table of the report);
+- ``full``: the paper's protocol (3 seeds x 50 trials per task) for every experiment.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mapvla.eval.runner import Protocol, Variant, evaluate
+from mapvla.offline.build import MemoryConfig
+from mapvla.offline.tuning import TuneConfig
+from mapvla.policies.pi0tiny.configuration import Pi0TinyConfig
+from mapvla.policies.pi0tiny.training import TrainConfig
+
+REPO = Path(__file__).resolve().parents[3]
+COMMITTED_POLICY = REPO / "artifacts" / "pi0tiny-libero10" / "checkpoint"
+COMMITTED_LIBRARY = REPO / "artifacts" / "memory-libero10"
+ABLATION_MODES = ("base", "universal", "task", "stage", "mapvla")
+PERTURBATIONS = ("smudge", "defocus", "gray_table", "cold", "warm")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    workdir: str = "runs/default"
+    data: str | None = None  # an existing dataset folder; None: collect into <workdir>/data
+    tasks: tuple[int, ...] = tuple(range(10))
+    demos_per_task: int = 40
+    collect_seed: int = 0
+    image_size: int = 128
+    workers: int = 2
+    policy_checkpoint: str | None = None  # an existing base policy; None: train into <workdir>/policy
+    library: str | None = None  # an existing memory library; None: build into <workdir>/memory
+    policy: Pi0TinyConfig = field(default_factory=Pi0TinyConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    memory: MemoryConfig = field(default_factory=MemoryConfig)
+    experiments: tuple[str, ...] = ("main", "perturbations", "fewshot")
+    main_modes: tuple[str, ...] = ABLATION_MODES
+    main: Protocol = field(default_factory=lambda: Protocol(trials=10, seeds=(7, 8, 9)))
+    perturbations: tuple[str, ...] = PERTURBATIONS
+    perturbation_protocol: Protocol = field(default_factory=lambda: Protocol(trials=10, seeds=(7,)))
+    fewshot: tuple[int, ...] = (10, 20)
+    fewshot_protocol: Protocol = field(default_factory=lambda: Protocol(trials=10, seeds=(7,)))
+    videos: int = 2  # diagnostic rollout videos (one success, one failure) per run; 0: none
+    report: str | None = None  # report folder; None: <workdir>/report
+
+
+PRESETS: dict[str, RunConfig] = {
+    "default": RunConfig(),
+    "full": RunConfig(
+        workdir="runs/full",
+        main=Protocol(trials=50, seeds=(7, 8, 9)),
+        perturbation_protocol=Protocol(trials=50, seeds=(7, 8, 9)),
+        fewshot_protocol=Protocol(trials=50, seeds=(7, 8, 9)),
+    ),
+    "demo": RunConfig(
+        workdir="runs/demo",
+        tasks=(0, 5, 6),
+        policy_checkpoint=str(COMMITTED_POLICY),
+        library=str(COMMITTED_LIBRARY),
+        experiments=("main",),
+        main_modes=("base", "mapvla"),
+        main=Protocol(tasks=(0, 5, 6), trials=5, seeds=(7,)),
+        videos=1,
+    ),
+}
+
+
+def log(msg: str) -> None:
+    print(f"[mapvla {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def _with_tasks(p: Protocol, tasks: tuple[int, ...]) -> Protocol:
+    return dataclasses.replace(p, tasks=tuple(t for t in p.tasks if t in tasks))
+
+
+def ensure_dataset(cfg: RunConfig) -> Path:
+    if cfg.data is not None:
+        path = Path(cfg.data)
+        if not path.exists():
+            raise FileNotFoundError(f"dataset {path} does not exist")
+        return path
+    from mapvla.data.collect import CollectConfig, collect
+
+    out = Path(cfg.workdir) / "data"
+    log(f"collecting {cfg.demos_per_task} demos x tasks {list(cfg.tasks)} into {out} (resumes if interrupted)")
+    collect(
+        CollectConfig(
+            out=str(out),
+            tasks=cfg.tasks,
+            demos_per_task=cfg.demos_per_task,
+            seed=cfg.collect_seed,
+            image_size=cfg.image_size,
+            workers=cfg.workers,
+            command=" ".join(sys.argv),
+        )
+    )
+    return out
+
+
+def select_episodes(dataset, tasks: tuple[int, ...], per_task: int | None) -> list[int]:
+    """The first ``per_task`` episodes (dataset order) of each task."""
+    ids = []
+    for t in tasks:
+        eps = dataset.episodes_for_task(task_id=t)
+        if not eps:
+            raise ValueError(f"{dataset.root}: no episodes for task {t}")
+        ids += eps if per_task is None else eps[:per_task]
+    return ids
+
+
+def ensure_policy(cfg: RunConfig, dataset, out: Path, per_task: int | None = None) -> Path:
+    """Train (or resume training) the base policy; returns the checkpoint folder."""
+    from mapvla.policies.pi0tiny.training import train_policy
+
+    ck = out / "checkpoint"
+    state = out / "train_state" / "train_state.json"
+    if ck.exists() and state.exists() and json.loads(state.read_text())["step"] >= cfg.train.steps:
+        return ck
+    ids = select_episodes(dataset, cfg.tasks, per_task)
+    log(f"loading {len(ids)} episodes at {cfg.policy.image_size}px for training")
+    frames = dataset.load_frames(ids, image_size=cfg.policy.image_size, cameras=cfg.policy.cameras, progress=True)
+    log(f"training the base policy on {len(frames)} frames into {out}")
+    info = {"dataset": str(dataset.root), "episodes": len(ids), "frames": len(frames), "demos_per_task": per_task}
+    train_policy(frames, out, cfg.policy, cfg.train, extra_info=info)
+    return ck
+
+
+def ensure_library(cfg: RunConfig, dataset, policy_ck: Path, out: Path, per_task: int | None = None) -> Path:
+    from mapvla.offline.build import build_memory
+    from mapvla.offline.library import LibraryError, MemoryLibrary
+    from mapvla.policies import load_policy
+
+    policy = load_policy(policy_ck, device="cpu")
+    if (out / "library.json").exists():
+        try:
+            lib = MemoryLibrary.load(out, fingerprint=policy.fingerprint())
+            if set(cfg.memory.granularities) <= set(lib.prompts):
+                return out
+        except LibraryError as e:
+            log(f"rebuilding the memory library: {e}")
+    ids = select_episodes(dataset, cfg.tasks, per_task)
+    log(f"building the memory library from {len(ids)} episodes into {out}")
+    episodes = [dataset.episode(i, images=True, image_size=policy.config.image_size) for i in ids]
+    build_memory(policy, episodes, out, cfg.memory, extra_settings={"dataset": str(dataset.root), "demos_per_task": per_task})
+    return out
+
+
+def run(cfg: RunConfig, command: str | None = None) -> dict:
+    """Run the configured pipeline end to end; returns the report's JSON."""
+    from mapvla.experiments.report import write_report
+
+    command = command or " ".join(["mapvla"] + sys.argv[1:])
+    work = Path(cfg.workdir)
+    work.mkdir(parents=True, exist_ok=True)
+    (work / "run_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2, default=str), encoding="utf-8")
+    t0 = time.time()
+    need_data = cfg.policy_checkpoint is None or cfg.library is None or "fewshot" in cfg.experiments
+    dataset = None
+    if need_data:
+        from mapvla.data.lerobot import open_dataset
+
+        dataset = open_dataset(ensure_dataset(cfg))
+    policy_ck = Path(cfg.policy_checkpoint) if cfg.policy_checkpoint else ensure_policy(cfg, dataset, work / "policy")
+    library = Path(cfg.library) if cfg.library else ensure_library(cfg, dataset, policy_ck, work / "memory")
+    sections: dict[str, Path] = {}
+    if "main" in cfg.experiments:
+        variants = [
+            Variant(m, str(policy_ck), m, None if m == "base" else str(library)) for m in cfg.main_modes
+        ]
+        log(f"evaluating {[v.name for v in variants]}: {cfg.main.describe()}")
+        evaluate(variants, _with_tasks(cfg.main, cfg.tasks), work / "eval" / "main", workers=cfg.workers)
+        sections["main"] = work / "eval" / "main"
+    if "fewshot" in cfg.experiments:
+        variants = []
+        for n in cfg.fewshot:
+            ck = ensure_policy(cfg, dataset, work / "fewshot" / f"{n}" / "policy", per_task=n)
+            lib = ensure_library(cfg, dataset, ck, work / "fewshot" / f"{n}" / "memory", per_task=n)
+            variants += [Variant(f"base@{n}shot", str(ck), "base"), Variant(f"mapvla@{n}shot", str(ck), "mapvla", str(lib))]
+        log(f"evaluating few-shot variants: {cfg.fewshot_protocol.describe()}")
+        evaluate(variants, _with_tasks(cfg.fewshot_protocol, cfg.tasks), work / "eval" / "fewshot", workers=cfg.workers)
+        sections["fewshot"] = work / "eval" / "fewshot"
+    if "perturbations" in cfg.experiments:
+        variants = []
+        for p in cfg.perturbations:
+            variants += [
+                Variant(f"base@{p}", str(policy_ck), "base", perturbation=p),
+                Variant(f"mapvla@{p}", str(policy_ck), "mapvla", str(library), perturbation=p),
+            ]
+        log(f"evaluating perturbations: {cfg.perturbation_protocol.describe()}")
+        evaluate(
+            variants, _with_tasks(cfg.perturbation_protocol, cfg.tasks), work / "eval" / "perturbations",
+            workers=cfg.workers,
+        )
+        sections["perturbations"] = work / "eval" / "perturbations"
+    report_dir = Path(cfg.report) if cfg.report else work / "report"
+    extra = {"wall_seconds": round(time.time() - t0, 1), "run_config": dataclasses.asdict(cfg)}
+    if cfg.videos and "main" in cfg.experiments:
+        from mapvla.experiments.diagnostics import record_videos
+
+        extra["videos"] = record_videos(policy_ck, library, cfg.main, report_dir, count=cfg.videos)
+    data = write_report(report_dir, sections, command, extra=_jsonable(extra))
+    log(f"report: {report_dir / 'report.md'}")
+    return data
+
+
+def _jsonable(d):
+    return json.loads(json.dumps(d, default=str))
+
+
+def default_tune() -> TuneConfig:
+    return TuneConfig()

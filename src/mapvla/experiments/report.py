@@ -1,0 +1,366 @@
+"""The experiment report: markdown + JSON + plots, from the evaluation records.
+
+Every table states the protocol it was measured under; every figure comes from ``episodes.jsonl`` files
+written by :mod:`mapvla.eval.runner`.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mapvla.eval.runner import Cell, read_episodes, summarize, variant_mean
+
+ABLATION = ("base", "universal", "task", "stage", "mapvla")
+ABLATION_LABELS = {
+    "base": "Base VLA",
+    "universal": "Universal prompt",
+    "task": "Task prompt",
+    "stage": "Stage prompt",
+    "mapvla": "MAP-VLA",
+}
+PERTURBATIONS = ("smudge", "defocus", "gray_table", "cold", "warm")
+
+
+@dataclass
+class Section:
+    name: str
+    protocol: dict
+    cells: dict[str, dict[int, Cell]]
+    episodes: list[dict] = field(default_factory=list)
+
+
+def load_section(name: str, folder: str | os.PathLike) -> Section | None:
+    folder = Path(folder)
+    eps = read_episodes(folder / "episodes.jsonl")
+    if not eps:
+        return None
+    proto = {}
+    if (folder / "protocol.json").exists():
+        proto = json.loads((folder / "protocol.json").read_text(encoding="utf-8"))
+    return Section(name, proto, summarize(eps), eps)
+
+
+def pct(x: float) -> str:
+    return "n/a" if x is None or not np.isfinite(x) else f"{100 * x:.1f}%"
+
+
+def _protocol_line(sec: Section) -> str:
+    p = sec.protocol.get("protocol", {})
+    if not p:
+        return ""
+    return (
+        f"*Protocol: {p['suite']}, tasks {p['tasks']}, {p['trials']} trials per task and seed (init states "
+        f"0..{p['trials'] - 1}), seeds {p['seeds']}, replan every {p['replan']} steps, max steps "
+        f"{p['max_steps'] or 'suite default (520)'}, {p['num_wait_steps']} wait steps, {p['image_size']} px renders. "
+        f"Std = standard deviation across seeds of the per-seed success rate.*"
+    )
+
+
+def task_table(sec: Section, variants: list[str], labels: dict[str, str] | None = None) -> str:
+    labels = labels or {}
+    variants = [v for v in variants if v in sec.cells]
+    tasks = sorted({t for v in variants for t in sec.cells[v]})
+    head = "| Method | " + " | ".join(f"Task {t}" for t in tasks) + " | Avg |"
+    sep = "|---|" + "---|" * (len(tasks) + 1)
+    rows = [head, sep]
+    for v in variants:
+        c = sec.cells[v]
+        mean, std, _ = variant_mean(c)
+        rows.append(
+            f"| {labels.get(v, v)} | "
+            + " | ".join(f"{pct(c[t].mean)} ± {pct(c[t].std)}" if t in c else "–" for t in tasks)
+            + f" | **{pct(mean)} ± {pct(std)}** |"
+        )
+    return "\n".join(rows)
+
+
+def summary_table(sec: Section, variants: list[str], labels: dict[str, str] | None = None) -> str:
+    labels = labels or {}
+    rows = ["| Variant | Success | Std (seeds) | Trials |", "|---|---|---|---|"]
+    for v in variants:
+        if v not in sec.cells:
+            continue
+        mean, std, _ = variant_mean(sec.cells[v])
+        n = sum(c.trials for c in sec.cells[v].values())
+        rows.append(f"| {labels.get(v, v)} | {pct(mean)} | ± {pct(std)} | {n} |")
+    return "\n".join(rows)
+
+
+def latency_stats(episodes: list[dict]) -> dict:
+    out = {}
+    by: dict[str, dict[str, list[float]]] = {}
+    for e in episodes:
+        d = by.setdefault(e["variant"], {"retrieval": [], "policy": []})
+        d["retrieval"] += e.get("retrieval_ms", [])
+        d["policy"] += e.get("policy_ms", [])
+    for v, d in by.items():
+        r, p = np.asarray(d["retrieval"]), np.asarray(d["policy"])
+        out[v] = {
+            "queries": int(len(p)),
+            "retrieval_ms_median": float(np.median(r)) if len(r) else None,
+            "retrieval_ms_p99": float(np.percentile(r, 99)) if len(r) else None,
+            "policy_ms_median": float(np.median(p)) if len(p) else None,
+            "policy_ms_p99": float(np.percentile(p, 99)) if len(p) else None,
+        }
+    return out
+
+
+def alpha_stats(episodes: list[dict], variant: str = "mapvla") -> dict:
+    a = np.asarray([x for e in episodes if e["variant"] == variant for x in e.get("alphas", [])])
+    if not len(a):
+        return {}
+    hist, edges = np.histogram(a, bins=10, range=(0, 1))
+    return {
+        "queries": int(len(a)),
+        "mean": float(a.mean()),
+        "fraction_above_0.99": float(np.mean(a > 0.99)),
+        "fraction_below_0.01": float(np.mean(a < 0.01)),
+        "histogram": hist.tolist(),
+        "bin_edges": edges.tolist(),
+    }
+
+
+def stage_jump_stats(episodes: list[dict], variant: str) -> dict:
+    changes, backs, queries = 0, 0, 0
+    for e in episodes:
+        if e["variant"] != variant:
+            continue
+        s = [0] + list(e.get("stages", []))
+        d = np.diff(s)
+        changes += int(np.sum(d != 0))
+        backs += int(np.sum(d < 0))
+        queries += len(s) - 1
+    if not queries:
+        return {}
+    return {"queries": queries, "stage_changes_per_query": changes / queries, "backward_jumps_per_query": backs / queries}
+
+
+def partial_table(sec: Section, variants: list[str], two_part: list[int], labels=None) -> str:
+    labels = labels or {}
+    rows = ["| Task | " + " | ".join(f"{labels.get(v, v)} partial | {labels.get(v, v)} complete" for v in variants) + " |"]
+    rows.append("|---|" + "---|---|" * len(variants))
+    for t in two_part:
+        cells = []
+        for v in variants:
+            c = sec.cells.get(v, {}).get(t)
+            cells += [pct(c.partial), pct(c.mean)] if c else ["–", "–"]
+        rows.append(f"| {t} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+# ---------------------------------------------------------------------------------------------- plots
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_tasks(sec: Section, variants: list[str], path: Path, labels=None, title="") -> None:
+    plt = _plt()
+    labels = labels or {}
+    variants = [v for v in variants if v in sec.cells]
+    tasks = sorted({t for v in variants for t in sec.cells[v]})
+    x = np.arange(len(tasks) + 1)
+    w = 0.8 / max(1, len(variants))
+    fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(x) + 2), 3.6), dpi=120)
+    for k, v in enumerate(variants):
+        c = sec.cells[v]
+        mean, std, _ = variant_mean(c)
+        ys = [c[t].mean if t in c else np.nan for t in tasks] + [mean]
+        es = [c[t].std if t in c else 0 for t in tasks] + [std]
+        ax.bar(x + (k - (len(variants) - 1) / 2) * w, np.asarray(ys) * 100, w, yerr=np.asarray(es) * 100,
+               label=labels.get(v, v), capsize=2)
+    ax.set_xticks(x, [f"T{t}" for t in tasks] + ["avg"])
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=8, ncol=min(5, len(variants)))
+    ax.set_title(title, fontsize=10)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_summary(sec: Section, variants: list[str], path: Path, labels=None, title="") -> None:
+    plt = _plt()
+    labels = labels or {}
+    variants = [v for v in variants if v in sec.cells]
+    means, stds = zip(*[variant_mean(sec.cells[v])[:2] for v in variants], strict=True) if variants else ((), ())
+    fig, ax = plt.subplots(figsize=(max(4, 1.2 * len(variants) + 1), 3.4), dpi=120)
+    ax.bar(range(len(variants)), np.asarray(means) * 100, yerr=np.asarray(stds) * 100, capsize=3, color="#4c72b0")
+    for i, m in enumerate(means):
+        ax.text(i, m * 100 + 2, f"{100 * m:.1f}", ha="center", fontsize=8)
+    ax.set_xticks(range(len(variants)), [labels.get(v, v) for v in variants], rotation=20, fontsize=8)
+    ax.set_ylabel("mean success (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title(title, fontsize=10)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_alpha(stats: dict, path: Path) -> None:
+    if not stats:
+        return
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(4.5, 3), dpi=120)
+    edges = np.asarray(stats["bin_edges"])
+    ax.bar(edges[:-1], stats["histogram"], width=np.diff(edges), align="edge", edgecolor="k", color="#dd8452")
+    ax.set_xlabel("alpha (weight of the memory-prompted chunk)")
+    ax.set_ylabel("queries")
+    ax.set_title("ensembling weight over all MAP-VLA queries", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------- report
+
+
+def machine() -> str:
+    from mapvla.envs.libero.experts.measure import machine_description
+
+    return machine_description()
+
+
+def write_report(
+    out_dir: str | os.PathLike,
+    sections: dict[str, str | os.PathLike],
+    command: str,
+    extra: dict | None = None,
+    two_part_tasks: tuple[int, ...] = (0, 1, 2, 3, 4, 6, 7, 9),
+) -> dict:
+    """Write ``report.md``, ``experiment.json`` and plots into ``out_dir`` from evaluation folders.
+
+    ``sections`` maps a section name (``main``, ``perturbations``, ``fewshot``) to its evaluation folder.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    loaded = {k: s for k, s in ((k, load_section(k, f)) for k, f in sections.items()) if s is not None}
+    extra = extra or {}
+    date = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    md = ["# MAP-VLA on LIBERO-Long: experiment report", ""]
+    md += [f"Generated {date} on {machine()} by `{command}`.", ""]
+    data: dict = {"command": command, "date": date, "machine": machine(), "sections": {}}
+    data.update({k: v for k, v in extra.items() if k != "markdown"})
+    if extra.get("markdown"):
+        md += [extra["markdown"], ""]
+
+    if "main" in loaded:
+        sec = loaded["main"]
+        md += ["## 1. Main result: base policy vs MAP-VLA", "", _protocol_line(sec), ""]
+        md += [task_table(sec, ["base", "mapvla"], ABLATION_LABELS), ""]
+        if "base" in sec.cells and "mapvla" in sec.cells:
+            b, bs, _ = variant_mean(sec.cells["base"])
+            m, ms, _ = variant_mean(sec.cells["mapvla"])
+            md += [f"Gain: **{100 * (m - b):+.1f} points** ({(m - b) / b * 100:+.1f}% relative); spread across "
+                   f"seeds {pct(bs)} (base) vs {pct(ms)} (MAP-VLA).", ""]
+        plot_tasks(sec, ["base", "mapvla"], out / "main_per_task.png", ABLATION_LABELS, "success per task")
+        md += ["![per task](main_per_task.png)", ""]
+        md += ["## 2. Ablation", "", _protocol_line(sec), ""]
+        md += [summary_table(sec, list(ABLATION), ABLATION_LABELS), ""]
+        md += [task_table(sec, list(ABLATION), ABLATION_LABELS), ""]
+        plot_summary(sec, list(ABLATION), out / "ablation.png", ABLATION_LABELS, "ablation")
+        md += ["![ablation](ablation.png)", ""]
+        md += ["## 6. Partial and complete success (two-part tasks)", "", _protocol_line(sec), ""]
+        md += ["Partial = the first goal conjunct held at some step of the episode; complete = task success.", ""]
+        md += [partial_table(sec, ["base", "mapvla"], list(two_part_tasks), ABLATION_LABELS), ""]
+        lat = latency_stats(sec.episodes)
+        md += ["## 5. Latency inside rollouts", "", _protocol_line(sec), ""]
+        md += ["| Variant | queries | retrieval median (ms) | retrieval p99 (ms) | policy median (ms) | policy p99 (ms) |",
+               "|---|---|---|---|---|---|"]
+        for v in ABLATION:
+            if v in lat:
+                s = lat[v]
+                f = [s["retrieval_ms_median"], s["retrieval_ms_p99"], s["policy_ms_median"], s["policy_ms_p99"]]
+                md.append(f"| {ABLATION_LABELS[v]} | {s['queries']} | " + " | ".join(f"{x:.2f}" for x in f) + " |")
+        if "base" in lat and "mapvla" in lat and lat["base"]["policy_ms_median"]:
+            ratio = lat["mapvla"]["policy_ms_median"] / lat["base"]["policy_ms_median"]
+            md += ["", f"Dual pass (MAP-VLA) / single pass (base), median policy time per query: **{ratio:.2f}x** "
+                       "(both passes in one batched call; single-threaded worker processes)."]
+            data["dual_pass_ratio"] = ratio
+        md += [""]
+        al = alpha_stats(sec.episodes)
+        jumps = {v: stage_jump_stats(sec.episodes, v) for v in ("stage", "mapvla")}
+        md += ["## 7. Diagnostics", ""]
+        if al:
+            md += [f"Alpha over {al['queries']} MAP-VLA queries: mean {al['mean']:.3f}, "
+                   f"{100 * al['fraction_above_0.99']:.1f}% above 0.99, {100 * al['fraction_below_0.01']:.1f}% below 0.01.", ""]
+            plot_alpha(al, out / "alpha_hist.png")
+            md += ["![alpha](alpha_hist.png)", ""]
+        for v, j in jumps.items():
+            if j:
+                md += [f"- {ABLATION_LABELS[v]}: stage changes per query {j['stage_changes_per_query']:.3f}, "
+                       f"backward jumps per query {j['backward_jumps_per_query']:.3f}."]
+        md += [""]
+        data["sections"]["main"] = _section_json(sec)
+        data["latency"] = lat
+        data["alpha"] = al
+        data["stage_jumps"] = jumps
+
+    if "perturbations" in loaded:
+        sec = loaded["perturbations"]
+        md += ["## 3. Visual perturbations", "", _protocol_line(sec), ""]
+        rows = ["| Perturbation | Base | MAP-VLA | abs. gain | rel. gain |", "|---|---|---|---|---|"]
+        for p in PERTURBATIONS:
+            b, m = sec.cells.get(f"base@{p}"), sec.cells.get(f"mapvla@{p}")
+            if not b or not m:
+                continue
+            bm, bs, _ = variant_mean(b)
+            mm, mstd, _ = variant_mean(m)
+            rel = (mm - bm) / bm * 100 if bm > 0 else float("nan")
+            rows.append(f"| {p} | {pct(bm)} ± {pct(bs)} | {pct(mm)} ± {pct(mstd)} | {100 * (mm - bm):+.1f} | {rel:+.1f}% |")
+        md += ["\n".join(rows), ""]
+        names = [f"{v}@{p}" for p in PERTURBATIONS for v in ("base", "mapvla")]
+        plot_summary(sec, names, out / "perturbations.png", title="success under visual perturbations")
+        md += ["![perturbations](perturbations.png)", ""]
+        data["sections"]["perturbations"] = _section_json(sec)
+
+    if "fewshot" in loaded:
+        sec = loaded["fewshot"]
+        md += ["## 4. Few-shot", "", _protocol_line(sec), ""]
+        md += ["Base policy trained, and memory built, from only N demonstrations per task.", ""]
+        names = [v for v in sorted(sec.cells)]
+        md += [summary_table(sec, names), "", task_table(sec, names), ""]
+        plot_summary(sec, names, out / "fewshot.png", title="few-shot")
+        md += ["![few-shot](fewshot.png)", ""]
+        data["sections"]["fewshot"] = _section_json(sec)
+
+    (out / "report.md").write_text("\n".join(md) + "\n", encoding="utf-8")
+    (out / "experiment.json").write_text(json.dumps(data, indent=2, default=float), encoding="utf-8")
+    return data
+
+
+def _section_json(sec: Section) -> dict:
+    variants = {}
+    for v, cells in sec.cells.items():
+        mean, std, per_seed = variant_mean(cells)
+        variants[v] = {
+            "success_mean": mean,
+            "success_std_across_seeds": std,
+            "per_seed_mean": {str(s): x for s, x in per_seed.items()},
+            "tasks": {
+                str(t): {
+                    "success_mean": c.mean,
+                    "success_std_across_seeds": c.std,
+                    "trials": c.trials,
+                    "successes": c.successes,
+                    "per_seed": {str(s): x for s, x in c.per_seed.items()},
+                    "partial_success": c.partial,
+                }
+                for t, c in cells.items()
+            },
+        }
+    return {"protocol": sec.protocol, "variants": variants}
