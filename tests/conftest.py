@@ -72,8 +72,16 @@ def tiny_config():
     from mapvla.policies.pi0tiny import Pi0TinyConfig
 
     return Pi0TinyConfig(
-        image_size=16, conv_channels=(8, 16), width=32, expert_width=32, depth=2, heads=2, action_horizon=4,
-        max_lang_tokens=6, vocab_size=64, num_inference_steps=4,
+        image_size=16,
+        conv_channels=(8, 16),
+        width=32,
+        expert_width=32,
+        depth=2,
+        heads=2,
+        action_horizon=4,
+        max_lang_tokens=6,
+        vocab_size=64,
+        num_inference_steps=4,
     )
 
 
@@ -92,5 +100,7 @@ def trained_tiny(tiny_config, tiny_frames, tmp_path_factory):
     from mapvla.policies.pi0tiny.training import TrainConfig, train_policy
 
     out = tmp_path_factory.mktemp("tiny_policy")
-    cfg = TrainConfig(steps=150, batch_size=16, lr=2e-3, warmup_steps=10, checkpoint_every=150, log_every=10, shift_pad=0)
+    cfg = TrainConfig(
+        steps=150, batch_size=16, lr=2e-3, warmup_steps=10, checkpoint_every=150, log_every=10, shift_pad=0
+    )
     return SimpleNamespace(policy=train_policy(tiny_frames, out, tiny_config, cfg, progress=False), run_dir=out)

@@ -21,9 +21,7 @@ def setup(trained_tiny, tmp_path_factory):
 
 
 def obs_of(ep, t):
-    return Observation(
-        state=ep.states[t], instruction=ep.instruction, images={c: v[t] for c, v in ep.images.items()}
-    )
+    return Observation(state=ep.states[t], instruction=ep.instruction, images={c: v[t] for c, v in ep.images.items()})
 
 
 @pytest.mark.parametrize("mode", ["base", "universal", "task", "stage", "mapvla"])

@@ -180,7 +180,13 @@ def test_resume_refuses_other_config(tiny_config, tiny_frames, tmp_path):
     cfg = TrainConfig(steps=2, batch_size=4, warmup_steps=1, checkpoint_every=2, shift_pad=0)
     train_policy(tiny_frames, tmp_path, tiny_config, cfg, progress=False)
     with pytest.raises(RunStateError, match="different train config"):
-        train_policy(tiny_frames, tmp_path, tiny_config, TrainConfig(steps=4, batch_size=4, shift_pad=0), progress=False)
+        train_policy(
+            tiny_frames,
+            tmp_path,
+            tiny_config,
+            TrainConfig(steps=4, batch_size=4, shift_pad=0),
+            progress=False,
+        )
 
 
 @pytest.mark.parametrize(

@@ -21,8 +21,14 @@ def shifted_frames(frames: FrameSet, stage: int, shift: float) -> FrameSet:
     acts = frames.actions.copy()
     acts[frames.stages == stage, 0] += shift
     return FrameSet(
-        images=frames.images, states=frames.states, actions=acts, episode=frames.episode, frame=frames.frame,
-        task=frames.task, instructions=frames.instructions, stages=frames.stages,
+        images=frames.images,
+        states=frames.states,
+        actions=acts,
+        episode=frames.episode,
+        frame=frames.frame,
+        task=frames.task,
+        instructions=frames.instructions,
+        stages=frames.stages,
     )
 
 
@@ -58,8 +64,14 @@ def test_tuning_leaves_policy_bit_identical_and_lowers_stage_loss(policy, tiny_f
     index = lay.index(frames.task, frames.stages)
     stage1 = np.flatnonzero(frames.stages == 1)
     loss_base = stage_losses(policy, frames, index, None, stage1)
-    res = tune_prompts(policy, frames, index, lay.num_prompts, TuneConfig(steps=120, batch_size=16, lr=2e-2,
-                                                                       warmup_steps=5), progress=False)
+    res = tune_prompts(
+        policy,
+        frames,
+        index,
+        lay.num_prompts,
+        TuneConfig(steps=120, batch_size=16, lr=2e-2, warmup_steps=5),
+        progress=False,
+    )
     after = policy.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
     loss_tuned = stage_losses(policy, frames, index, res.prompts, stage1)
@@ -81,7 +93,9 @@ def test_tuning_with_and_without_cache_agree(policy, tiny_frames):
     index = np.zeros(len(tiny_frames), dtype=np.int64)
     cfg = TuneConfig(steps=5, batch_size=4, warmup_steps=1)
     a = tune_prompts(policy, tiny_frames, index, 1, cfg, progress=False)
-    b = tune_prompts(policy, tiny_frames, index, 1, TuneConfig(**{**cfg.__dict__, "cache_prefix": False}), progress=False)
+    b = tune_prompts(
+        policy, tiny_frames, index, 1, TuneConfig(**{**cfg.__dict__, "cache_prefix": False}), progress=False
+    )
     torch.testing.assert_close(a.prompts, b.prompts, atol=1e-6, rtol=1e-5)
 
 

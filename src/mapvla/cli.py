@@ -44,8 +44,14 @@ def cmd_train(a: argparse.Namespace) -> None:
     tasks = tuple(a.tasks) if a.tasks else tuple(sorted({m.task_id for m in ds.iter_meta()}))
     ids = select_episodes(ds, tasks, a.demos_per_task)
     frames = ds.load_frames(ids, image_size=pcfg.image_size, cameras=pcfg.cameras, progress=True)
-    info = {"dataset": str(Path(a.data)), "episodes": len(ids), "frames": len(frames), "tasks": list(tasks),
-            "demos_per_task": a.demos_per_task, "command": " ".join(sys.argv)}
+    info = {
+        "dataset": str(Path(a.data)),
+        "episodes": len(ids),
+        "frames": len(frames),
+        "tasks": list(tasks),
+        "demos_per_task": a.demos_per_task,
+        "command": " ".join(sys.argv),
+    }
     train_policy(frames, a.out, pcfg, tcfg, resume=not a.no_resume, extra_info=info)
     print(f"checkpoint: {Path(a.out) / 'checkpoint'}")
 
@@ -62,9 +68,14 @@ def cmd_build_memory(a: argparse.Namespace) -> None:
     tasks = tuple(a.tasks) if a.tasks else tuple(sorted({m.task_id for m in ds.iter_meta()}))
     ids = select_episodes(ds, tasks, a.demos_per_task)
     episodes = [ds.episode(i, images=True, image_size=policy.config.image_size) for i in ids]
-    lib = build_memory(policy, episodes, a.out, mcfg, extra_settings={"dataset": str(a.data), "command": " ".join(sys.argv)})
-    print(f"memory library: {a.out} ({len(lib.tasks)} tasks, prompts: "
-          + ", ".join(f"{g} {tuple(p.shape)}" for g, p in lib.prompts.items()) + ")")
+    lib = build_memory(
+        policy, episodes, a.out, mcfg, extra_settings={"dataset": str(a.data), "command": " ".join(sys.argv)}
+    )
+    print(
+        f"memory library: {a.out} ({len(lib.tasks)} tasks, prompts: "
+        + ", ".join(f"{g} {tuple(p.shape)}" for g, p in lib.prompts.items())
+        + ")"
+    )
 
 
 def cmd_evaluate(a: argparse.Namespace) -> None:
@@ -81,7 +92,8 @@ def cmd_evaluate(a: argparse.Namespace) -> None:
     eps = evaluate(variants, proto, a.out, workers=a.workers)
     for v, cells in summarize(eps).items():
         mean, std, _ = variant_mean(cells)
-        print(f"{v:24s} success {100 * mean:5.1f}% ± {100 * std:.1f} over {sum(c.trials for c in cells.values())} episodes")
+        n = sum(c.trials for c in cells.values())
+        print(f"{v:24s} success {100 * mean:5.1f}% ± {100 * std:.1f} over {n} episodes")
 
 
 def cmd_report(a: argparse.Namespace) -> None:
@@ -151,7 +163,12 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("evaluate", help="evaluate policy variants on a suite (parallel, resumable)")
     s.add_argument("--policy", required=True)
     s.add_argument("--library", default=None)
-    s.add_argument("--modes", nargs="+", default=["base", "mapvla"], choices=["base", "universal", "task", "stage", "mapvla"])
+    s.add_argument(
+        "--modes",
+        nargs="+",
+        default=["base", "mapvla"],
+        choices=["base", "universal", "task", "stage", "mapvla"],
+    )
     s.add_argument("--perturbations", nargs="+", default=["none"])
     s.add_argument("--temperature", type=float, default=1.0)
     s.add_argument("--workers", type=int, default=2)

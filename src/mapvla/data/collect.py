@@ -158,7 +158,7 @@ def _load_backend_class(spec: str):
 
 # ------------------------------------------------------------------------------------------------ worker
 _BACKENDS: OrderedDict[tuple, object] = OrderedDict()
-_MAX_BACKENDS = 2  # environments kept alive per worker process (task switches are rare)
+_MAX_BACKENDS = 1  # environments kept alive per worker process (each holds ~1-3 GB)
 
 
 def _init_worker() -> None:
@@ -420,6 +420,8 @@ def collect(config: CollectConfig) -> dict:
     out = Path(config.out)
     staging = out / STAGING
     saved = _read_staging(staging, config)
+    for leftover in staging.glob("task-*/.tmp-*"):  # episodes cut off while being written
+        shutil.rmtree(leftover, ignore_errors=True)
     staged = _scan_staged(staging)
     records = _read_attempts(staging)
     states: dict[int, _TaskState] = {}

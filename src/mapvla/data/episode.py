@@ -71,9 +71,8 @@ class Episode:
             if arr is not None and not np.all(np.isfinite(arr)):
                 bad = int(np.argwhere(~np.isfinite(arr))[0][0])
                 raise EpisodeError(f"{where}: {name} has a non-finite value at frame {bad}")
-        if self.stages is not None and self.stage_names is not None and len(self.stages):
-            if self.stages.min() < 0 or self.stages.max() >= len(self.stage_names):
-                raise EpisodeError(
-                    f"{where}: stage annotations out of range 0..{len(self.stage_names) - 1}"
-                )
+        names = self.stage_names
+        if self.stages is not None and names is not None and len(self.stages):  # noqa: SIM102
+            if self.stages.min() < 0 or self.stages.max() >= len(names):
+                raise EpisodeError(f"{where}: stage annotations out of range 0..{len(self.stage_names) - 1}")
         return self

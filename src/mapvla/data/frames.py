@@ -30,7 +30,12 @@ class FrameSet:
 
     def __post_init__(self) -> None:
         n = len(self.states)
-        for name, arr in [("actions", self.actions), ("episode", self.episode), ("frame", self.frame), ("task", self.task)]:
+        for name, arr in [
+            ("actions", self.actions),
+            ("episode", self.episode),
+            ("frame", self.frame),
+            ("task", self.task),
+        ]:
             if len(arr) != n:
                 raise ValueError(f"FrameSet: {name} has {len(arr)} rows, states has {n}")
         for cam, img in self.images.items():

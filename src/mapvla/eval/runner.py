@@ -124,9 +124,7 @@ def evaluate(
         if v.library is not None and not Path(v.library).exists():
             raise FileNotFoundError(f"variant {v.name!r}: memory library {v.library} does not exist")
     path = out / "episodes.jsonl"
-    done = {
-        Unit(e["variant"], e["task"], e["seed"], e["trial"]).key for e in read_episodes(path) if "variant" in e
-    }
+    done = {Unit(e["variant"], e["task"], e["seed"], e["trial"]).key for e in read_episodes(path) if "variant" in e}
     todo = [u for u in plan_units(variants, protocol) if u.key not in done]
     (out / "protocol.json").write_text(
         json.dumps({"protocol": asdict(protocol), "variants": [asdict(v) for v in variants]}, indent=2),
@@ -250,7 +248,12 @@ def _run_package(pk: list[Unit], variants: dict, protocol: Protocol, state: dict
     task_key = task if library is not None else None
     for u in pk:
         res = run_episode(
-            env, agent, task=task_key, init_state=u.trial, seed=u.seed, replan=protocol.replan,
+            env,
+            agent,
+            task=task_key,
+            init_state=u.trial,
+            seed=u.seed,
+            replan=protocol.replan,
             max_steps=protocol.max_steps,
         )
         rec = {"variant": u.variant, "task": u.task, "seed": u.seed, "trial": u.trial, "time": time.time()}

@@ -18,7 +18,9 @@ from mapvla.offline.segmentation import StateFeatures, stage_agreement
 from mapvla.online.retrieval import DEFAULT_RETRIEVAL_FEATURES, stage_retrieval_accuracy
 
 
-def retrieval_accuracy(library: MemoryLibrary, features: StateFeatures | None = None, window: int | None = None) -> dict:
+def retrieval_accuracy(
+    library: MemoryLibrary, features: StateFeatures | None = None, window: int | None = None
+) -> dict:
     feats = features
     if feats is None:
         d = library.settings.get("retrieval_features")
@@ -86,8 +88,15 @@ def record_videos(policy_ck, library_dir, protocol, out_dir, count: int = 2, max
         try:
             for trial in range(max_trials):
                 frames: list = []
-                res = run_episode(env, agent, task=task, init_state=trial, seed=protocol.seeds[0], replan=protocol.replan,
-                                  video=frames)
+                res = run_episode(
+                    env,
+                    agent,
+                    task=task,
+                    init_state=trial,
+                    seed=protocol.seeds[0],
+                    replan=protocol.replan,
+                    video=frames,
+                )
                 if not wanted.get(res.success):
                     continue
                 wanted[res.success] = False

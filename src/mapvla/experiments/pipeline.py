@@ -133,7 +133,12 @@ def ensure_policy(cfg: RunConfig, dataset, out: Path, per_task: int | None = Non
     log(f"loading {len(ids)} episodes at {cfg.policy.image_size}px for training")
     frames = dataset.load_frames(ids, image_size=cfg.policy.image_size, cameras=cfg.policy.cameras, progress=True)
     log(f"training the base policy on {len(frames)} frames into {out}")
-    info = {"dataset": str(dataset.root), "episodes": len(ids), "frames": len(frames), "demos_per_task": per_task}
+    info = {
+        "dataset": str(dataset.root),
+        "episodes": len(ids),
+        "frames": len(frames),
+        "demos_per_task": per_task,
+    }
     train_policy(frames, out, cfg.policy, cfg.train, extra_info=info)
     return ck
 
@@ -154,7 +159,13 @@ def ensure_library(cfg: RunConfig, dataset, policy_ck: Path, out: Path, per_task
     ids = select_episodes(dataset, cfg.tasks, per_task)
     log(f"building the memory library from {len(ids)} episodes into {out}")
     episodes = [dataset.episode(i, images=True, image_size=policy.config.image_size) for i in ids]
-    build_memory(policy, episodes, out, cfg.memory, extra_settings={"dataset": str(dataset.root), "demos_per_task": per_task})
+    build_memory(
+        policy,
+        episodes,
+        out,
+        cfg.memory,
+        extra_settings={"dataset": str(dataset.root), "demos_per_task": per_task},
+    )
     return out
 
 
@@ -177,9 +188,7 @@ def run(cfg: RunConfig, command: str | None = None) -> dict:
     library = Path(cfg.library) if cfg.library else ensure_library(cfg, dataset, policy_ck, work / "memory")
     sections: dict[str, Path] = {}
     if "main" in cfg.experiments:
-        variants = [
-            Variant(m, str(policy_ck), m, None if m == "base" else str(library)) for m in cfg.main_modes
-        ]
+        variants = [Variant(m, str(policy_ck), m, None if m == "base" else str(library)) for m in cfg.main_modes]
         log(f"evaluating {[v.name for v in variants]}: {cfg.main.describe()}")
         evaluate(variants, _with_tasks(cfg.main, cfg.tasks), work / "eval" / "main", workers=cfg.workers)
         sections["main"] = work / "eval" / "main"
@@ -188,9 +197,17 @@ def run(cfg: RunConfig, command: str | None = None) -> dict:
         for n in cfg.fewshot:
             ck = ensure_policy(cfg, dataset, work / "fewshot" / f"{n}" / "policy", per_task=n)
             lib = ensure_library(cfg, dataset, ck, work / "fewshot" / f"{n}" / "memory", per_task=n)
-            variants += [Variant(f"base@{n}shot", str(ck), "base"), Variant(f"mapvla@{n}shot", str(ck), "mapvla", str(lib))]
+            variants += [
+                Variant(f"base@{n}shot", str(ck), "base"),
+                Variant(f"mapvla@{n}shot", str(ck), "mapvla", str(lib)),
+            ]
         log(f"evaluating few-shot variants: {cfg.fewshot_protocol.describe()}")
-        evaluate(variants, _with_tasks(cfg.fewshot_protocol, cfg.tasks), work / "eval" / "fewshot", workers=cfg.workers)
+        evaluate(
+            variants,
+            _with_tasks(cfg.fewshot_protocol, cfg.tasks),
+            work / "eval" / "fewshot",
+            workers=cfg.workers,
+        )
         sections["fewshot"] = work / "eval" / "fewshot"
     if "perturbations" in cfg.experiments:
         variants = []
@@ -201,7 +218,9 @@ def run(cfg: RunConfig, command: str | None = None) -> dict:
             ]
         log(f"evaluating perturbations: {cfg.perturbation_protocol.describe()}")
         evaluate(
-            variants, _with_tasks(cfg.perturbation_protocol, cfg.tasks), work / "eval" / "perturbations",
+            variants,
+            _with_tasks(cfg.perturbation_protocol, cfg.tasks),
+            work / "eval" / "perturbations",
             workers=cfg.workers,
         )
         sections["perturbations"] = work / "eval" / "perturbations"

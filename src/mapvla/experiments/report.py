@@ -138,14 +138,21 @@ def stage_jump_stats(episodes: list[dict], variant: str) -> dict:
         queries += len(s) - 1
     if not queries:
         return {}
-    return {"queries": queries, "stage_changes_per_query": changes / queries, "backward_jumps_per_query": backs / queries}
+    return {
+        "queries": queries,
+        "stage_changes_per_query": changes / queries,
+        "backward_jumps_per_query": backs / queries,
+    }
 
 
 def partial_table(sec: Section, variants: list[str], two_part: list[int], labels=None) -> str:
     labels = labels or {}
-    rows = ["| Task | " + " | ".join(f"{labels.get(v, v)} partial | {labels.get(v, v)} complete" for v in variants) + " |"]
+    rows = [
+        "| Task | " + " | ".join(f"{labels.get(v, v)} partial | {labels.get(v, v)} complete" for v in variants) + " |"
+    ]
     rows.append("|---|" + "---|---|" * len(variants))
-    for t in two_part:
+    evaluated = {t for v in variants for t in sec.cells.get(v, {})}
+    for t in [t for t in two_part if t in evaluated]:
         cells = []
         for v in variants:
             c = sec.cells.get(v, {}).get(t)
@@ -179,8 +186,14 @@ def plot_tasks(sec: Section, variants: list[str], path: Path, labels=None, title
         mean, std, _ = variant_mean(c)
         ys = [c[t].mean if t in c else np.nan for t in tasks] + [mean]
         es = [c[t].std if t in c else 0 for t in tasks] + [std]
-        ax.bar(x + (k - (len(variants) - 1) / 2) * w, np.asarray(ys) * 100, w, yerr=np.asarray(es) * 100,
-               label=labels.get(v, v), capsize=2)
+        ax.bar(
+            x + (k - (len(variants) - 1) / 2) * w,
+            np.asarray(ys) * 100,
+            w,
+            yerr=np.asarray(es) * 100,
+            label=labels.get(v, v),
+            capsize=2,
+        )
     ax.set_xticks(x, [f"T{t}" for t in tasks] + ["avg"])
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 105)
@@ -254,56 +267,86 @@ def write_report(
     md = ["# MAP-VLA on LIBERO-Long: experiment report", ""]
     md += [f"Generated {date} on {machine()} by `{command}`.", ""]
     data: dict = {"command": command, "date": date, "machine": machine(), "sections": {}}
-    data.update({k: v for k, v in extra.items() if k != "markdown"})
+    data.update({k: v for k, v in extra.items() if not k.endswith("markdown")})
     if extra.get("markdown"):
         md += [extra["markdown"], ""]
 
+    blocks: dict[int, list[str]] = {}
+    head = md
     if "main" in loaded:
         sec = loaded["main"]
+        md = blocks.setdefault(1, [])
         md += ["## 1. Main result: base policy vs MAP-VLA", "", _protocol_line(sec), ""]
         md += [task_table(sec, ["base", "mapvla"], ABLATION_LABELS), ""]
         if "base" in sec.cells and "mapvla" in sec.cells:
             b, bs, _ = variant_mean(sec.cells["base"])
             m, ms, _ = variant_mean(sec.cells["mapvla"])
-            md += [f"Gain: **{100 * (m - b):+.1f} points** ({(m - b) / b * 100:+.1f}% relative); spread across "
-                   f"seeds {pct(bs)} (base) vs {pct(ms)} (MAP-VLA).", ""]
+            rel = f"{(m - b) / b * 100:+.1f}% relative" if b > 0 else "relative gain undefined at 0% base"
+            md += [
+                f"Gain: **{100 * (m - b):+.1f} points** ({rel}); spread across "
+                f"seeds {pct(bs)} (base) vs {pct(ms)} (MAP-VLA).",
+                "",
+            ]
         plot_tasks(sec, ["base", "mapvla"], out / "main_per_task.png", ABLATION_LABELS, "success per task")
         md += ["![per task](main_per_task.png)", ""]
+        md = blocks.setdefault(2, [])
         md += ["## 2. Ablation", "", _protocol_line(sec), ""]
         md += [summary_table(sec, list(ABLATION), ABLATION_LABELS), ""]
         md += [task_table(sec, list(ABLATION), ABLATION_LABELS), ""]
         plot_summary(sec, list(ABLATION), out / "ablation.png", ABLATION_LABELS, "ablation")
         md += ["![ablation](ablation.png)", ""]
+        md = blocks.setdefault(6, [])
         md += ["## 6. Partial and complete success (two-part tasks)", "", _protocol_line(sec), ""]
-        md += ["Partial = the first goal conjunct held at some step of the episode; complete = task success.", ""]
+        md += [
+            "Partial = the first goal conjunct held at some step of the episode; complete = task success.",
+            "",
+        ]
         md += [partial_table(sec, ["base", "mapvla"], list(two_part_tasks), ABLATION_LABELS), ""]
         lat = latency_stats(sec.episodes)
+        md = blocks.setdefault(5, [])
         md += ["## 5. Latency inside rollouts", "", _protocol_line(sec), ""]
-        md += ["| Variant | queries | retrieval median (ms) | retrieval p99 (ms) | policy median (ms) | policy p99 (ms) |",
-               "|---|---|---|---|---|---|"]
+        md += [
+            "| Variant | queries | retrieval median (ms) | retrieval p99 (ms) | policy median (ms) | policy p99 (ms) |",
+            "|---|---|---|---|---|---|",
+        ]
         for v in ABLATION:
             if v in lat:
                 s = lat[v]
-                f = [s["retrieval_ms_median"], s["retrieval_ms_p99"], s["policy_ms_median"], s["policy_ms_p99"]]
+                f = [
+                    s["retrieval_ms_median"],
+                    s["retrieval_ms_p99"],
+                    s["policy_ms_median"],
+                    s["policy_ms_p99"],
+                ]
                 md.append(f"| {ABLATION_LABELS[v]} | {s['queries']} | " + " | ".join(f"{x:.2f}" for x in f) + " |")
         if "base" in lat and "mapvla" in lat and lat["base"]["policy_ms_median"]:
             ratio = lat["mapvla"]["policy_ms_median"] / lat["base"]["policy_ms_median"]
-            md += ["", f"Dual pass (MAP-VLA) / single pass (base), median policy time per query: **{ratio:.2f}x** "
-                       "(both passes in one batched call; single-threaded worker processes)."]
+            md += [
+                "",
+                f"Dual pass (MAP-VLA) / single pass (base), median policy time per query: **{ratio:.2f}x** "
+                "(both passes in one batched call; single-threaded worker processes).",
+            ]
             data["dual_pass_ratio"] = ratio
         md += [""]
         al = alpha_stats(sec.episodes)
         jumps = {v: stage_jump_stats(sec.episodes, v) for v in ("stage", "mapvla")}
+        md = blocks.setdefault(7, [])
         md += ["## 7. Diagnostics", ""]
         if al:
-            md += [f"Alpha over {al['queries']} MAP-VLA queries: mean {al['mean']:.3f}, "
-                   f"{100 * al['fraction_above_0.99']:.1f}% above 0.99, {100 * al['fraction_below_0.01']:.1f}% below 0.01.", ""]
+            md += [
+                f"Alpha over {al['queries']} MAP-VLA queries: mean {al['mean']:.3f}, "
+                f"{100 * al['fraction_above_0.99']:.1f}% above 0.99, "
+                f"{100 * al['fraction_below_0.01']:.1f}% below 0.01.",
+                "",
+            ]
             plot_alpha(al, out / "alpha_hist.png")
             md += ["![alpha](alpha_hist.png)", ""]
         for v, j in jumps.items():
             if j:
-                md += [f"- {ABLATION_LABELS[v]}: stage changes per query {j['stage_changes_per_query']:.3f}, "
-                       f"backward jumps per query {j['backward_jumps_per_query']:.3f}."]
+                md += [
+                    f"- {ABLATION_LABELS[v]}: stage changes per query {j['stage_changes_per_query']:.3f}, "
+                    f"backward jumps per query {j['backward_jumps_per_query']:.3f}."
+                ]
         md += [""]
         data["sections"]["main"] = _section_json(sec)
         data["latency"] = lat
@@ -312,6 +355,7 @@ def write_report(
 
     if "perturbations" in loaded:
         sec = loaded["perturbations"]
+        md = blocks.setdefault(3, [])
         md += ["## 3. Visual perturbations", "", _protocol_line(sec), ""]
         rows = ["| Perturbation | Base | MAP-VLA | abs. gain | rel. gain |", "|---|---|---|---|---|"]
         for p in PERTURBATIONS:
@@ -321,7 +365,9 @@ def write_report(
             bm, bs, _ = variant_mean(b)
             mm, mstd, _ = variant_mean(m)
             rel = (mm - bm) / bm * 100 if bm > 0 else float("nan")
-            rows.append(f"| {p} | {pct(bm)} ± {pct(bs)} | {pct(mm)} ± {pct(mstd)} | {100 * (mm - bm):+.1f} | {rel:+.1f}% |")
+            rows.append(
+                f"| {p} | {pct(bm)} ± {pct(bs)} | {pct(mm)} ± {pct(mstd)} | {100 * (mm - bm):+.1f} | {rel:+.1f}% |"
+            )
         md += ["\n".join(rows), ""]
         names = [f"{v}@{p}" for p in PERTURBATIONS for v in ("base", "mapvla")]
         plot_summary(sec, names, out / "perturbations.png", title="success under visual perturbations")
@@ -330,6 +376,7 @@ def write_report(
 
     if "fewshot" in loaded:
         sec = loaded["fewshot"]
+        md = blocks.setdefault(4, [])
         md += ["## 4. Few-shot", "", _protocol_line(sec), ""]
         md += ["Base policy trained, and memory built, from only N demonstrations per task.", ""]
         names = [v for v in sorted(sec.cells)]
@@ -338,7 +385,11 @@ def write_report(
         md += ["![few-shot](fewshot.png)", ""]
         data["sections"]["fewshot"] = _section_json(sec)
 
-    (out / "report.md").write_text("\n".join(md) + "\n", encoding="utf-8")
+    if extra.get("diagnostics_markdown"):
+        blocks.setdefault(7, ["## 7. Diagnostics", ""]).extend([extra["diagnostics_markdown"], ""])
+    for k in sorted(blocks):
+        head += blocks[k]
+    (out / "report.md").write_text("\n".join(head) + "\n", encoding="utf-8")
     (out / "experiment.json").write_text(json.dumps(data, indent=2, default=float), encoding="utf-8")
     return data
 

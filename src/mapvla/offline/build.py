@@ -141,13 +141,24 @@ def build_memory(
 
     stages_per_task = tuple(t.num_stages for t in tasks)
     prompts, tune_log = {}, {}
-    cache = PrefixCache(policy, frames, dtype=config.tune.cache_dtype, progress=progress) if config.tune.cache_prefix else None
+    cache = (
+        PrefixCache(policy, frames, dtype=config.tune.cache_dtype, progress=progress)
+        if config.tune.cache_prefix
+        else None
+    )
     for g in config.granularities:
         lay = PromptLayout(g, stages_per_task)
         index = lay.index(frame_task, frame_stage)
         res = tune_prompts(
-            policy, frames, index, lay.num_prompts, config.tune, out_dir=out / "tuning" / g,
-            desc=f"tune {g} prompts ({lay.num_prompts})", progress=progress, cache=cache,
+            policy,
+            frames,
+            index,
+            lay.num_prompts,
+            config.tune,
+            out_dir=out / "tuning" / g,
+            desc=f"tune {g} prompts ({lay.num_prompts})",
+            progress=progress,
+            cache=cache,
         )
         prompts[g] = res.prompts
         tune_log[g] = {"num_prompts": lay.num_prompts, "seconds": round(res.seconds, 1), "log": res.log}

@@ -51,8 +51,10 @@ class TaskMemory:
         if n == 0:
             raise LibraryError(f"task {self.key!r}: no demonstrations")
         if not (len(self.actions) == len(self.labels) == n):
-            raise LibraryError(f"task {self.key!r}: {n} state arrays but {len(self.actions)} action and "
-                               f"{len(self.labels)} label arrays")
+            raise LibraryError(
+                f"task {self.key!r}: {n} state arrays but {len(self.actions)} action and "
+                f"{len(self.labels)} label arrays"
+            )
         dim = self.states[0].shape[1] if self.states[0].ndim == 2 else None
         for i, (s, a, lab) in enumerate(zip(self.states, self.actions, self.labels, strict=True)):
             if s.ndim != 2 or s.shape[1] != dim:
@@ -123,7 +125,9 @@ class MemoryLibrary:
     def save(self, path: str | os.PathLike) -> Path:
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
-        tensors: dict[str, torch.Tensor] = {f"prompts.{g}": p.detach().cpu().contiguous() for g, p in self.prompts.items()}
+        tensors: dict[str, torch.Tensor] = {
+            f"prompts.{g}": p.detach().cpu().contiguous() for g, p in self.prompts.items()
+        }
         tasks_meta = []
         for i, t in enumerate(self.tasks):
             lengths = np.array([len(s) for s in t.states], dtype=np.int64)
@@ -177,8 +181,11 @@ class MemoryLibrary:
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise LibraryError(f"{man_path}: corrupt manifest ({e})") from e
         if not isinstance(man, dict) or man.get("format") != FORMAT:
-            raise LibraryError(f"{man_path}: not a mapvla memory library (field 'format' is {man.get('format')!r})"
-                               if isinstance(man, dict) else f"{man_path}: not a JSON object")
+            raise LibraryError(
+                f"{man_path}: not a mapvla memory library (field 'format' is {man.get('format')!r})"
+                if isinstance(man, dict)
+                else f"{man_path}: not a JSON object"
+            )
         if man.get("format_version") != FORMAT_VERSION:
             raise LibraryError(
                 f"{man_path}: format_version {man.get('format_version')!r}; this mapvla reads version {FORMAT_VERSION}"

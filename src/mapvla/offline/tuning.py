@@ -221,7 +221,9 @@ def stage_losses(
                 noise = torch.randn(b["actions"].shape, generator=gen).to(device)
                 tau = policy.sample_time(len(idx), gen)  # type: ignore[attr-defined]
                 losses.append(
-                    policy.flow_matching_loss(prefix, inp, b["actions"].to(device), noise, tau, b["action_mask"].to(device))
+                    policy.flow_matching_loss(
+                        prefix, inp, b["actions"].to(device), noise, tau, b["action_mask"].to(device)
+                    )
                 )
     return float(torch.cat(losses).mean())
 

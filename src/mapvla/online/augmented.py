@@ -21,8 +21,8 @@ import torch
 
 from mapvla.envs.base import Observation
 from mapvla.offline.library import MemoryLibrary
-from mapvla.online.ensemble import ensemble
 from mapvla.offline.segmentation import StateFeatures
+from mapvla.online.ensemble import ensemble
 from mapvla.online.retrieval import DEFAULT_RETRIEVAL_FEATURES, Retriever, pad_window
 from mapvla.policies.base import PrefixEmbedding, VLAPolicy
 
@@ -56,7 +56,9 @@ class MemoryAugmentedPolicy:
             library.check_policy(policy.fingerprint())
             need = {"universal": "universal", "task": "task", "stage": "stage", "mapvla": "stage"}[config.mode]
             if need not in library.prompts:
-                raise ValueError(f"mode {config.mode!r} needs {need!r} prompts; the library has {sorted(library.prompts)}")
+                raise ValueError(
+                    f"mode {config.mode!r} needs {need!r} prompts; the library has {sorted(library.prompts)}"
+                )
         self.window = int(config.window or (library.settings.get("window", 10) if library else 10))
         feats = library.settings.get("retrieval_features") if library else None
         self.features = StateFeatures.from_dict(feats) if feats else DEFAULT_RETRIEVAL_FEATURES
@@ -129,7 +131,8 @@ class MemoryAugmentedPolicy:
         else:
             v = self.library.prompt("stage", self.task_pos, self.stage).to(pol.device)
             both = PrefixEmbedding(
-                torch.cat([base.tokens, base.tokens + v.to(base.tokens.dtype)]), torch.cat([base.mask, base.mask])
+                torch.cat([base.tokens, base.tokens + v.to(base.tokens.dtype)]),
+                torch.cat([base.mask, base.mask]),
             )
             out = pol.sample_actions(both, inp.repeat(2), noise.repeat(2, 1, 1), steps).cpu().numpy()
             a_base, a_mem = out[0], out[1]

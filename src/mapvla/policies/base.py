@@ -132,7 +132,11 @@ def config_hash(config: Any) -> str:
 
 
 def make_fingerprint(name: str, prefix_shape: tuple[int, int], config: Any, weights_hash: str | None = None) -> dict:
-    fp = {"policy": name, "prefix_shape": [int(prefix_shape[0]), int(prefix_shape[1])], "config_hash": config_hash(config)}
+    fp = {
+        "policy": name,
+        "prefix_shape": [int(prefix_shape[0]), int(prefix_shape[1])],
+        "config_hash": config_hash(config),
+    }
     if weights_hash is not None:
         fp["weights_hash"] = weights_hash
     return fp

@@ -106,7 +106,11 @@ def check_state_dict(expected: dict[str, torch.Tensor], got: dict[str, torch.Ten
     missing = sorted(set(expected) - set(got))
     unexpected = sorted(set(got) - set(expected))
     if missing or unexpected:
-        raise CheckpointError(f"{where}: weights do not match the config: missing {missing[:5]}, unexpected {unexpected[:5]}")
+        raise CheckpointError(
+            f"{where}: weights do not match the config: missing {missing[:5]}, unexpected {unexpected[:5]}"
+        )
     for k, v in expected.items():
         if tuple(v.shape) != tuple(got[k].shape):
-            raise CheckpointError(f"{where}: tensor {k!r} has shape {tuple(got[k].shape)}, config expects {tuple(v.shape)}")
+            raise CheckpointError(
+                f"{where}: tensor {k!r} has shape {tuple(got[k].shape)}, config expects {tuple(v.shape)}"
+            )

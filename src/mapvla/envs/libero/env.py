@@ -271,6 +271,7 @@ class LiberoEnv:
 
     def render(self) -> dict[str, np.ndarray]:
         size = self.config.image_size
+        self.sim.forward()  # after a step, body poses lag the reported state by one substep until forward()
         images = {}
         for cam in self.config.cameras:
             img = self.sim.render(width=size, height=size, camera_name=CAMERA_NAMES[cam])
@@ -298,10 +299,10 @@ class LiberoEnv:
         self.raw_obs = self._env.env._get_observations(force_update=True)
 
     def close(self) -> None:
-        try:
+        import contextlib
+
+        with contextlib.suppress(Exception):  # teardown of GL contexts is noisy
             self._env.close()
-        except Exception:  # pragma: no cover - teardown of GL contexts is noisy
-            pass
 
     # ----------------------------------------------------------------- helpers
     def with_config(self, **changes) -> LiberoConfig:

@@ -19,7 +19,7 @@ class Pi0TinyConfig:
 
     image_size: int = 64
     cameras: tuple[str, ...] = CAMERAS
-    conv_channels: tuple[int, ...] = (32, 64, 128)
+    conv_channels: tuple[int, ...] = (32, 64, 128, 128)
     vocab_size: int = 1024
     max_lang_tokens: int = 16
     width: int = 128

@@ -141,7 +141,9 @@ class Pi0TinyPolicy(nn.Module):
         super().__init__()
         cfg = self.config = config
         self.tokenizer = HashTokenizer(cfg.vocab_size, cfg.max_lang_tokens)
-        self.state_norm = state_norm or Normalizer(np.zeros(cfg.state_dim, np.float32), np.ones(cfg.state_dim, np.float32))
+        self.state_norm = state_norm or Normalizer(
+            np.zeros(cfg.state_dim, np.float32), np.ones(cfg.state_dim, np.float32)
+        )
         self.action_norm = action_norm or Normalizer(
             np.zeros(cfg.action_dim, np.float32), np.ones(cfg.action_dim, np.float32)
         )
@@ -196,7 +198,10 @@ class Pi0TinyPolicy(nn.Module):
         return self.prepare_arrays(images, states, [o.instruction for o in observations])
 
     def prepare_arrays(
-        self, images: dict[str, np.ndarray | torch.Tensor], states: np.ndarray | torch.Tensor, instructions: list[str]
+        self,
+        images: dict[str, np.ndarray | torch.Tensor],
+        states: np.ndarray | torch.Tensor,
+        instructions: list[str],
     ) -> PolicyInput:
         dev = self.device
         tokens, mask = self.tokenizer(instructions)
@@ -231,14 +236,24 @@ class Pi0TinyPolicy(nn.Module):
         return cache
 
     def denoise(
-        self, cache: list[tuple], prefix_mask: torch.Tensor, state: torch.Tensor, x_tau: torch.Tensor, tau: torch.Tensor
+        self,
+        cache: list[tuple],
+        prefix_mask: torch.Tensor,
+        state: torch.Tensor,
+        x_tau: torch.Tensor,
+        tau: torch.Tensor,
     ) -> torch.Tensor:
         """Predict the flow field ``u`` for noisy normalised actions ``x_tau`` (B, H, A) at time ``tau`` (B,)."""
         x = self.suffix_hidden(cache, prefix_mask, state, x_tau, tau)
         return self.action_out(self.suffix_norm(x[:, 1:]))
 
     def suffix_hidden(
-        self, cache: list[tuple], prefix_mask: torch.Tensor, state: torch.Tensor, x_tau: torch.Tensor, tau: torch.Tensor
+        self,
+        cache: list[tuple],
+        prefix_mask: torch.Tensor,
+        state: torch.Tensor,
+        x_tau: torch.Tensor,
+        tau: torch.Tensor,
     ) -> torch.Tensor:
         """The action expert's last hidden states (B, 1 + H, expert_width): the state token, then the actions."""
         b, h, _ = x_tau.shape
@@ -249,9 +264,9 @@ class Pi0TinyPolicy(nn.Module):
         act = self.action_time_mlp(torch.cat([act, temb], dim=-1)) + self.action_pos
         x = torch.cat([state_tok, act], dim=1)
         s = h + 1
-        attn = torch.cat(
-            [prefix_mask[:, None, :].expand(b, s, -1), self._suffix_mask[None].expand(b, s, s)], dim=-1
-        )[:, None]
+        attn = torch.cat([prefix_mask[:, None, :].expand(b, s, -1), self._suffix_mask[None].expand(b, s, s)], dim=-1)[
+            :, None
+        ]
         for layer, kv in zip(self.layers, cache, strict=True):
             x = layer.forward_suffix(x, kv, attn)
         return x

@@ -163,7 +163,12 @@ def train_policy(
             noise = torch.randn(b["actions"].shape, generator=gen).to(device)
             tau = policy.sample_time(cfg.batch_size, gen)
             loss = policy.flow_matching_loss(
-                policy.embed_prefix(inp), inp, b["actions"].to(device), noise, tau, b["action_mask"].to(device)
+                policy.embed_prefix(inp),
+                inp,
+                b["actions"].to(device),
+                noise,
+                tau,
+                b["action_mask"].to(device),
             ).mean()
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, cfg)
@@ -184,7 +189,12 @@ def train_policy(
             bar.update(1)
             if step % cfg.log_every == 0 or step == cfg.steps:
                 rate = samples / max(1e-9, time.time() - t_start)
-                rec = {"step": step, "loss": float(np.mean(run_loss)), "lr": lr_at(step - 1, cfg), "samples_per_s": rate}
+                rec = {
+                    "step": step,
+                    "loss": float(np.mean(run_loss)),
+                    "lr": lr_at(step - 1, cfg),
+                    "samples_per_s": rate,
+                }
                 log.write(json.dumps(rec) + "\n")
                 log.flush()
                 bar.set_postfix(loss=f"{rec['loss']:.4f}", sps=f"{rate:.0f}")

@@ -61,6 +61,27 @@ def down_mat(finger_angle: float) -> np.ndarray:
     return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
 
 
+def rot_axis(u: Vec, a: float) -> np.ndarray:
+    """Rotation by ``a`` about the unit axis ``u`` (Rodrigues)."""
+    u = np.asarray(u, dtype=np.float64)
+    k = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+    return np.eye(3) + np.sin(a) * k + (1.0 - np.cos(a)) * (k @ k)
+
+
+def gripper_mat(angle: float, tilt: float = 0.0) -> np.ndarray:
+    """:func:`down_mat` tilted by ``tilt`` about the finger axis (positive tilts the fingertips towards the
+    finger axis rotated by +90 degrees, e.g. towards +y for ``angle = 0``)."""
+    r = down_mat(angle)
+    if tilt == 0.0:
+        return r
+    return rot_axis([np.cos(angle), np.sin(angle), 0.0], tilt) @ r
+
+
+def finger_dir(angle: float, tilt: float = 0.0) -> Vec:
+    """Unit vector along the fingers (from the hand to the fingertips)."""
+    return gripper_mat(angle, tilt)[:, 2]
+
+
 def finger_angle(env: LiberoEnv) -> float:
     r = eef_mat(env)
     return float(np.arctan2(r[1, 0], r[0, 0]))
@@ -114,12 +135,16 @@ class MovePose(Primitive):
 
     ``angle`` (evaluated at start, or every step with ``track``) is the finger axis' heading in the table
     plane; with ``symmetric`` the gripper takes the equivalent heading (mod pi) nearest its current one.
-    Ends when within ``tol`` metres and ``ang_tol`` radians, or after ``max_steps``.
+    ``tilt`` tilts the gripper about its finger axis (see :func:`gripper_mat`). Ends when within ``tol``
+    metres and ``ang_tol`` radians, when ``until(env)`` holds, when stalled (``stall_steps``), or after
+    ``max_steps``.
     """
 
     target: Target
     angle: Callable[[LiberoEnv], float]
     gripper: float = OPEN
+    tilt: float = 0.0
+    until: Callable[[LiberoEnv], bool] | None = None
     gain: float = 12.0
     max_speed: float = 1.0
     tol: float = 0.01
@@ -129,7 +154,9 @@ class MovePose(Primitive):
     symmetric: bool = True
     rot_gain: float = 1.5
     max_rot: float = 0.5
+    stall_steps: int = 0  # > 0: also end once the gripper has moved < 1.5 mm over this many steps
     _goal: Vec | None = field(default=None, init=False, repr=False)
+    _trail: list = field(default_factory=list, init=False, repr=False)
     _angle: float = field(default=0.0, init=False, repr=False)
     _steps: int = field(default=0, init=False, repr=False)
 
@@ -143,13 +170,25 @@ class MovePose(Primitive):
     def start(self, env: LiberoEnv) -> None:
         self._resolve(env)
         self._steps = 0
+        self._trail = []
+
+    def _stalled(self, env: LiberoEnv) -> bool:
+        if self.stall_steps <= 0:
+            return False
+        self._trail.append(eef_pos(env))
+        if len(self._trail) <= self.stall_steps:
+            return False
+        self._trail.pop(0)
+        return bool(np.linalg.norm(self._trail[-1] - self._trail[0]) < 0.0015)
 
     def act(self, env: LiberoEnv) -> Vec | None:
         if self.track:
             self._resolve(env)
         err = self._goal - eef_pos(env)
-        rot = axis_angle(down_mat(self._angle) @ eef_mat(env).T)
+        rot = axis_angle(gripper_mat(self._angle, self.tilt) @ eef_mat(env).T)
         done = np.linalg.norm(err) < self.tol and np.linalg.norm(rot) < self.ang_tol
+        if (self.until is not None and self.until(env)) or self._stalled(env):
+            done = True
         if done or self._steps >= self.max_steps:
             return None
         self._steps += 1
@@ -228,6 +267,16 @@ def geom_pos(env: LiberoEnv, name: str) -> Vec:
     return np.asarray(sim.data.geom_xpos[sim.model.geom_name2id(name)], dtype=np.float64).copy()
 
 
+def geom_box(env: LiberoEnv, name: str) -> tuple[Vec, Vec]:
+    """World-axis-aligned bounds ``(lo, hi)`` of a box geom."""
+    sim = env.sim
+    g = sim.model.geom_name2id(name)
+    r = np.asarray(sim.data.geom_xmat[g], dtype=np.float64).reshape(3, 3)
+    half = np.abs(r) @ np.asarray(sim.model.geom_size[g], dtype=np.float64)
+    c = np.asarray(sim.data.geom_xpos[g], dtype=np.float64)
+    return c - half, c + half
+
+
 def local_point(env: LiberoEnv, body: str, offset: Vec) -> Vec:
     """World position of a point given in a body's frame."""
     return body_pos(env, body) + body_mat(env, body) @ np.asarray(offset, dtype=np.float64)
@@ -278,6 +327,40 @@ def turn_knob(
     )
 
 
+def grasp_stage(
+    rng: np.random.Generator,
+    *,
+    at: Target,
+    heading: Callable[[LiberoEnv], float],
+    name: str,
+    lift: float = 0.12,
+    hover: float = 0.09,
+) -> Stage:
+    """Grasp at the point ``at(env)`` with the finger axis at ``heading(env)``: rise clear of whatever the
+    gripper last touched, hover above the point, descend, close, lift."""
+    speed = rng.uniform(0.7, 1.0)
+    hov = hover + rng.uniform(-0.02, 0.02)
+    approach = np.concatenate([rng.uniform(-0.015, 0.015, 2), [0.0]])
+    lift_z = lift + rng.uniform(-0.01, 0.03)
+
+    def rise(env):
+        p = eef_pos(env)
+        return np.array([p[0], p[1], max(p[2], at(env)[2] + hov)])
+
+    return Stage(
+        name,
+        [
+            MovePose(rise, finger_angle, OPEN, max_speed=speed, tol=0.015, max_steps=40),
+            MovePose(lambda e: at(e) + approach + [0, 0, hov], heading, OPEN, max_speed=speed, tol=0.012),
+            MovePose(at, heading, OPEN, max_speed=0.5 * speed, tol=0.006, max_steps=70),
+            Gripper(CLOSE, steps=int(rng.integers(10, 14))),
+            MovePose(
+                lambda e: eef_pos(e) + [0, 0, lift_z], finger_angle, CLOSE, max_speed=speed, tol=0.02, max_steps=50
+            ),
+        ],
+    )
+
+
 def grasp_handle(
     rng: np.random.Generator,
     *,
@@ -289,42 +372,13 @@ def grasp_handle(
 ) -> Stage:
     """Grasp ``obj`` by a handle: ``handle`` is the grasp point in the object's frame; the fingers close along
     the object's local x axis (across a handle that lies in its local y-z plane)."""
-    speed = rng.uniform(0.7, 1.0)
-    hover = rng.uniform(0.07, 0.11)
-    point = np.asarray(handle, dtype=np.float64) + [
-        0.0,
-        rng.uniform(-jitter, jitter),
-        rng.uniform(-jitter, jitter),
-    ]
-    approach = np.concatenate([rng.uniform(-0.015, 0.015, 2), [0.0]])
-    lift_z = lift + rng.uniform(-0.01, 0.03)
-
-    def at(env):
-        return local_point(env, obj, point)
-
-    def heading(env):
-        return yaw_of(body_mat(env, obj))
-
-    def rise(env):  # first clear whatever the gripper just let go of
-        p = eef_pos(env)
-        return np.array([p[0], p[1], max(p[2], at(env)[2] + hover)])
-
-    return Stage(
-        name,
-        [
-            MovePose(rise, finger_angle, OPEN, max_speed=speed, tol=0.015, max_steps=40),
-            MovePose(lambda e: at(e) + approach + [0, 0, hover], heading, OPEN, max_speed=speed, tol=0.012),
-            MovePose(at, heading, OPEN, max_speed=0.5 * speed, tol=0.006, max_steps=70),
-            Gripper(CLOSE, steps=int(rng.integers(10, 14))),
-            MovePose(
-                lambda e: eef_pos(e) + [0, 0, lift_z],
-                finger_angle,
-                CLOSE,
-                max_speed=speed,
-                tol=0.02,
-                max_steps=50,
-            ),
-        ],
+    point = np.asarray(handle, dtype=np.float64) + [0.0, rng.uniform(-jitter, jitter), rng.uniform(-jitter, jitter)]
+    return grasp_stage(
+        rng,
+        at=lambda env: local_point(env, obj, point),
+        heading=lambda env: yaw_of(body_mat(env, obj)),
+        name=name,
+        lift=lift,
     )
 
 
@@ -460,6 +514,181 @@ class BothMokaPotsOnStove(ScriptedExpert):
                 )
             )
         return stages
+
+
+# Bottom drawer of the white cabinet (task 3): box geoms of the drawer and of the fixed cabinet above it.
+DRAWER_JOINT = "white_cabinet_1_bottom_level"
+DRAWER_FLOOR = "white_cabinet_1_g38"
+DRAWER_FRONT_WALL = "white_cabinet_1_g35"  # inner front wall of the drawer box
+DRAWER_HANDLE = "white_cabinet_1_g40"  # the bottom drawer's handle bar
+MIDDLE_HANDLE = "white_cabinet_1_g29"  # the (closed) middle drawer's handle bar, just above the open drawer
+CABINET_FRONT = "white_cabinet_1_g22"  # front of the middle drawer: the plane the bottom drawer closes flush with
+DRAWER_CLOSED = 0.0  # WhiteCabinet.is_close: joint > 0.0 (its range ends at 0.01)
+BOWL_RADIUS = 0.054
+BOWL_GRASP = (0.043, 0.0, 0.037)  # grasp point on the bowl's rim (+x side), from the bowl's origin
+
+
+@register
+class BowlInDrawerAndClose(ScriptedExpert):
+    """Task 3: put the black bowl in the (open) bottom drawer of the cabinet and close it.
+
+    The bottom drawer starts open (joint -0.16 to -0.14 m; closed is > 0). The bowl is grasped by its far (+x)
+    rim. The open part of the drawer is barely wider than the bowl: lowered straight down, the bowl's rim
+    must pass in front of the middle drawer's handle, which puts its near side over the drawer's front wall.
+    So the bowl goes down just in front of that handle; if its near side lands on the wall, the bowl swings
+    about the grasp (far side down, under the handle), is slid forward into the drawer and set down flat.
+    The drawer is then pushed shut by its handle (see :func:`push_drawer`).
+    """
+
+    task_id = 3
+
+    def plan(self, env, rng: np.random.Generator) -> list[Stage]:
+        bowl = "akita_black_bowl_1"
+        grasp = np.asarray(BOWL_GRASP) + [rng.uniform(-0.003, 0.002), 0.0, rng.uniform(-0.003, 0.003)]
+        return [
+            grasp_stage(
+                rng, at=lambda e: body_pos(e, bowl) + grasp, heading=lambda e: 0.0, name="grasp black bowl", lift=0.12
+            ),
+            bowl_into_drawer(rng, bowl=bowl, name="place bowl in drawer"),
+            push_drawer(rng, name="close drawer"),
+        ]
+
+
+def bowl_into_drawer(rng: np.random.Generator, *, bowl: str, name: str) -> Stage:
+    """Lower a grasped bowl into the open bottom drawer (see :class:`BowlInDrawerAndClose`)."""
+    speed = rng.uniform(0.7, 1.0)
+    jx = rng.uniform(-0.012, 0.012)
+    j_desc, j_final = rng.uniform(-0.002, 0.002, 2)
+    high = rng.uniform(0.11, 0.15)
+    memo: dict[str, Vec] = {}
+
+    def plan_points(env):
+        if "off" in memo:
+            return
+        floor_lo, floor_hi = geom_box(env, DRAWER_FLOOR)
+        _, wall_hi = geom_box(env, DRAWER_FRONT_WALL)
+        handle_lo, _ = geom_box(env, MIDDLE_HANDLE)
+        front_lo, _ = geom_box(env, CABINET_FRONT)
+        x = (floor_lo[0] + floor_hi[0]) / 2 + jx
+        y_desc = handle_lo[1] - BOWL_RADIUS - 0.004 + j_desc
+        y_final = min(front_lo[1] - BOWL_RADIUS - 0.006, max(wall_hi[1] + BOWL_RADIUS + 0.004, y_desc + 0.012))
+        floor = floor_hi[2] - 0.002  # bowl origin when it rests on the drawer floor
+        memo["off"] = eef_pos(env) - body_pos(env, bowl)  # gripper relative to the bowl
+        memo["desc"] = np.array([x, y_desc, floor])
+        memo["final"] = np.array([x, y_final + j_final, floor])
+
+    def eef_at(key, dz):
+        def f(env):
+            plan_points(env)
+            return memo[key] + memo["off"] + [0.0, 0.0, dz]
+
+        return f
+
+    def slide(env):  # forward by the planned amount from wherever the bowl got to
+        return eef_pos(env) + [0.0, memo["final"][1] - memo["desc"][1], 0.0]
+
+    up = rng.uniform(0.08, 0.12)
+    return Stage(
+        name,
+        [
+            MovePose(eef_at("desc", high), finger_angle, CLOSE, max_speed=speed, tol=0.01),
+            MovePose(eef_at("desc", 0.026), finger_angle, CLOSE, max_speed=0.35 * speed, tol=0.006, max_steps=70),
+            MovePose(slide, finger_angle, CLOSE, max_speed=0.3 * speed, tol=0.005, max_steps=40),
+            MovePose(eef_at("final", 0.007), finger_angle, CLOSE, max_speed=0.3 * speed, tol=0.005, max_steps=50),
+            Gripper(OPEN, steps=int(rng.integers(8, 12))),
+            MovePose(lambda e: eef_pos(e) + [0, 0, up], finger_angle, OPEN, max_speed=speed, tol=0.01, max_steps=40),
+        ],
+    )
+
+
+def push_drawer(rng: np.random.Generator, *, name: str) -> Stage:
+    """Close the bottom drawer by pushing its handle bar with the closed gripper, in two strokes.
+
+    The first stroke pushes with the gripper upright (finger axis along x, so the hand is thin along the push)
+    until the drawer is about 9 cm from shut; further on, an upright hand would hit the middle drawer's front
+    and handle, and the forearm the cabinet's top. For the last stroke the gripper tilts about its finger
+    axis so that the fingertips lead, and pushes until the joint passes the closed threshold. (Tilting near
+    the drawer's open position instead swings the robot's wrist into the wine rack.)
+    """
+    tilt = rng.uniform(np.radians(52), np.radians(62))
+    speed = rng.uniform(0.6, 0.9)
+    d = finger_dir(0.0, tilt)
+    tip = 0.012  # grip site to fingertip along the fingers
+    dx = rng.uniform(-0.02, 0.02)
+    dz = rng.uniform(-0.003, 0.003)
+    first = rng.uniform(0.085, 0.10)
+    goal = DRAWER_CLOSED + rng.uniform(0.004, 0.007)
+
+    def face(env):  # middle of the handle bar's front face
+        lo, hi = geom_box(env, DRAWER_HANDLE)
+        return np.array([(lo[0] + hi[0]) / 2 + dx, lo[1], (lo[2] + hi[2]) / 2 + dz])
+
+    def upright(offset):
+        return lambda env: face(env) + [0.0, -0.014 + offset, 0.0]
+
+    def tilted(offset):
+        return lambda env: face(env) + [0.0, offset, 0.0] - d * tip
+
+    def q(env):
+        return joint_qpos(env, DRAWER_JOINT)
+
+    x_axis = lambda env: 0.0  # noqa: E731 - the finger axis stays along x throughout
+    kw = dict(symmetric=False, ang_tol=0.08)
+    pre = rng.uniform(0.03, 0.05)
+    return Stage(
+        name,
+        [
+            Gripper(CLOSE, steps=int(rng.integers(6, 10))),
+            MovePose(lambda e: upright(-pre)(e) + [0, 0, 0.06], x_axis, CLOSE, max_speed=speed, tol=0.012, **kw),
+            MovePose(upright(-0.01), x_axis, CLOSE, max_speed=0.6 * speed, tol=0.006, max_steps=60, **kw),
+            MovePose(
+                upright(0.025),
+                x_axis,
+                CLOSE,
+                track=True,
+                until=lambda e: q(e) >= -first,
+                stall_steps=12,
+                max_speed=0.6 * speed,
+                tol=0.0,
+                max_steps=120,
+                **kw,
+            ),
+            MovePose(
+                lambda e: eef_pos(e) + [0, -0.02, 0.03],
+                x_axis,
+                CLOSE,
+                tilt=tilt,
+                max_speed=speed,
+                tol=0.01,
+                max_steps=60,
+                **kw,
+            ),
+            MovePose(tilted(-0.012), x_axis, CLOSE, tilt=tilt, max_speed=0.6 * speed, tol=0.006, max_steps=60, **kw),
+            MovePose(
+                tilted(0.02),
+                x_axis,
+                CLOSE,
+                tilt=tilt,
+                track=True,
+                until=lambda e: q(e) >= goal,
+                stall_steps=15,
+                max_speed=0.5 * speed,
+                tol=0.0,
+                max_steps=100,
+                **kw,
+            ),
+            MovePose(
+                lambda e: eef_pos(e) + [0, -0.06, 0.05],
+                x_axis,
+                OPEN,
+                tilt=tilt,
+                max_speed=speed,
+                tol=0.015,
+                max_steps=40,
+                **kw,
+            ),
+        ],
+    )
 
 
 __all__ = [

@@ -47,9 +47,7 @@ def machine_description() -> str:
 
 def code_version() -> str:
     try:
-        out = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5
-        )
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5)
         return out.stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
@@ -116,9 +114,7 @@ def main(argv: list[str] | None = None) -> None:
         with open(tmp, "w", encoding="utf-8") as f:
             json.dump(data, f, indent=2)
         os.replace(tmp, a.out)
-        print(
-            f"task {t}: {entry['successes']}/{entry['trials']} mean steps {entry['mean_steps']}", flush=True
-        )
+        print(f"task {t}: {entry['successes']}/{entry['trials']} mean steps {entry['mean_steps']}", flush=True)
 
 
 if __name__ == "__main__":

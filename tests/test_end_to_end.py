@@ -1,0 +1,114 @@
+"""The real pipeline on real (tiny) data: a 3-demo LIBERO dataset collected by ``mapvla collect``.
+
+tests/data/libero10_tiny was made with
+``mapvla collect --tasks 0 --demos-per-task 3 --seed 123 --image-size 32 --workers 0 --no-sim-states
+--clean-staging --out tests/data/libero10_tiny``.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mapvla.data.lerobot import open_dataset
+from mapvla.envs.base import Observation
+from mapvla.offline.build import MemoryConfig, build_memory
+from mapvla.offline.library import MemoryLibrary
+from mapvla.offline.tuning import TuneConfig
+from mapvla.online.augmented import AugmentConfig, MemoryAugmentedPolicy
+from mapvla.policies import load_policy
+from mapvla.policies.pi0tiny import Pi0TinyConfig
+from mapvla.policies.pi0tiny.training import TrainConfig, read_log, train_policy
+
+DATA = Path(__file__).parent / "data" / "libero10_tiny"
+CFG = Pi0TinyConfig(
+    image_size=16,
+    conv_channels=(8, 16),
+    width=32,
+    expert_width=32,
+    depth=2,
+    heads=2,
+    action_horizon=4,
+    max_lang_tokens=8,
+    vocab_size=64,
+    num_inference_steps=3,
+)
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    root = tmp_path_factory.mktemp("e2e")
+    ds = open_dataset(DATA)
+    frames = ds.load_frames(image_size=CFG.image_size, cameras=CFG.cameras)
+    train_policy(
+        frames,
+        root / "policy",
+        CFG,
+        TrainConfig(steps=60, batch_size=16, lr=2e-3, warmup_steps=5, checkpoint_every=60, log_every=10),
+        progress=False,
+    )
+    policy = load_policy(root / "policy" / "checkpoint", device="cpu")
+    episodes = [ds.episode(i, images=True, image_size=CFG.image_size) for i in ds.episode_indices]
+    build_memory(
+        policy,
+        episodes,
+        root / "memory",
+        MemoryConfig(tune=TuneConfig(steps=20, batch_size=8)),
+        progress=False,
+    )
+    return root, ds, policy, episodes
+
+
+def test_dataset_is_real_libero(pipeline):
+    _, ds, _, episodes = pipeline
+    assert len(ds) == 3 and all(ep.task_id == 0 and ep.suite == "libero_10" for ep in episodes)
+    assert all(ep.stages is not None and ep.stage_names for ep in episodes)
+
+
+def test_training_learns(pipeline):
+    root = pipeline[0]
+    log = read_log(root / "policy" / "log.jsonl")
+    assert log[-1]["loss"] < log[0]["loss"]
+
+
+def test_library_round_trip_and_replay(pipeline):
+    root, _, policy, episodes = pipeline
+    lib = MemoryLibrary.load(root / "memory", fingerprint=policy.fingerprint())
+    task = lib.tasks[0]
+    assert task.num_demos == 3 and task.num_stages >= 2 and task.true_stages is not None
+    agent = MemoryAugmentedPolicy(policy, lib, AugmentConfig(mode="mapvla"))
+    ep = episodes[0]
+    agent.reset(0, seed=0)
+    alphas = []
+    for t in range(len(ep)):
+        if t % 5:
+            agent.observe(ep.states[t])
+            continue
+        obs = Observation(ep.states[t], ep.instruction, {c: v[t] for c, v in ep.images.items()})
+        chunk = agent.act(obs)
+        assert chunk.shape == (CFG.action_horizon, 7) and np.all(np.isfinite(chunk))
+        alphas.append(agent.last_info["alpha"])
+    assert agent.stage == task.num_stages - 1  # replaying a demonstration reaches its last stage
+    assert all(0 <= a <= 1 for a in alphas)
+
+
+@pytest.mark.libero
+def test_evaluate_resume_and_report_in_libero(pipeline, tmp_path):
+    from mapvla.eval.runner import Protocol, Variant, evaluate, read_episodes
+    from mapvla.experiments.report import write_report
+
+    root = pipeline[0]
+    variants = [
+        Variant("base", str(root / "policy" / "checkpoint"), "base"),
+        Variant("mapvla", str(root / "policy" / "checkpoint"), "mapvla", str(root / "memory")),
+    ]
+    proto = Protocol(tasks=(0,), trials=1, seeds=(7,), max_steps=12, image_size=32)
+    eps = evaluate(variants, proto, tmp_path / "eval", workers=0, progress=False)
+    assert sorted(e["variant"] for e in eps) == ["base", "mapvla"]
+    assert all(e["steps"] == 12 and e["queries"] == 3 for e in eps)  # replan 5: queries at steps 0, 5, 10
+    mv = next(e for e in eps if e["variant"] == "mapvla")
+    assert len(mv["alphas"]) == 3 and len(mv["stages"]) == 3
+    again = evaluate(variants, proto, tmp_path / "eval", workers=0, progress=False)  # resume: nothing left
+    assert len(again) == 2 and len(read_episodes(tmp_path / "eval" / "episodes.jsonl")) == 2
+    data = write_report(tmp_path / "report", {"main": tmp_path / "eval"}, "pytest")
+    assert "main" in data["sections"] and (tmp_path / "report" / "report.md").exists()
