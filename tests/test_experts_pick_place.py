@@ -35,9 +35,19 @@ angle = st.floats(-np.pi + 1e-3, np.pi - 1e-3, allow_nan=False)
 
 
 def mat_to_quat(m: np.ndarray) -> np.ndarray:
-    """(x, y, z, w) from a rotation matrix (reference for the tests; Shepperd's method, w >= 0 branch only)."""
-    w = np.sqrt(max(1e-12, 1.0 + np.trace(m))) / 2.0
-    return np.array([(m[2, 1] - m[1, 2]) / (4 * w), (m[0, 2] - m[2, 0]) / (4 * w), (m[1, 0] - m[0, 1]) / (4 * w), w])
+    """(x, y, z, w) from a rotation matrix (a reference for the tests: Shepperd's method)."""
+    m = np.asarray(m, dtype=np.float64)
+    tr = np.trace(m)
+    if tr > 0:
+        s = 2.0 * np.sqrt(1.0 + tr)
+        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
+    else:
+        i = int(np.argmax(np.diag(m)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
+        q = [0.0, 0.0, 0.0, (m[k, j] - m[j, k]) / s]
+        q[i], q[j], q[k] = s / 4, (m[j, i] + m[i, j]) / s, (m[k, i] + m[i, k]) / s
+    return np.asarray(q)
 
 
 class FakeEnv:
@@ -48,6 +58,14 @@ class FakeEnv:
 
 
 # --------------------------------------------------------------------------- orientation maths
+
+
+@settings(max_examples=60, deadline=None)
+@given(unit, unit, unit, st.floats(0.0, np.pi, allow_nan=False))
+def test_quat_to_mat_round_trips(x, y, z, theta):
+    axis = np.array([x, y, z]) + [0, 0, 1e-3]
+    r = rot_axis(axis, theta)
+    assert np.allclose(quat_to_mat(mat_to_quat(r)), r, atol=1e-9)
 
 
 def test_quat_to_mat_known_rotations():

@@ -472,13 +472,12 @@ def grasp_stage(
 ) -> Stage:
     """Approach ``grasp_point`` from above (turned to ``yaw`` on the way), descend, close, lift by ``lift``.
 
-    With ``clear_of`` (the grasped object's name) the approach point is raised above the other objects
-    around the grasp point, so the fingers do not come down on a tall neighbour. The approach point is
-    re-evaluated at every step (objects may still be settling when an episode starts).
-
     ``grasp_point(env)`` is where the gripper site should be when the fingers close; it is evaluated at the
-    start of each primitive (so it follows an object nudged on the way). Randomised per episode: a small
-    offset of the grasp point, the approach point's offset and height, the lift height, the closing time.
+    start of each primitive (so it follows an object nudged on the way), the approach point at every step
+    (objects may still be settling when an episode starts). With ``clear_of`` (the grasped object's name)
+    the approach point is raised above the other objects around the grasp point, so the fingers do not come
+    down on a tall neighbour. Randomised per episode: a small offset of the grasp point, the approach
+    point's offset and height, the lift height, the closing time.
     """
     off = np.concatenate([jitter(rng, offset, 2), [0.0]])
     appr = np.concatenate([jitter(rng, approach, 2), [0.0]])
@@ -530,9 +529,7 @@ def grasp_stage(
                 rotation=rot(),
             ),
             Gripper(CLOSE, steps=int(rng.integers(*close_steps))),
-            MoveTo(
-                lifted, CLOSE, gain=style.gain, max_speed=style.speed, tol=0.02, max_steps=60, rotation=rot()
-            ),
+            MoveTo(lifted, CLOSE, gain=style.gain, max_speed=style.speed, tol=0.02, max_steps=60, rotation=rot()),
         ],
     )
 
@@ -553,12 +550,15 @@ def place_stage(
     open_steps: tuple[int, int] = (8, 12),
     place_tol: float = 0.008,
     max_hold_dist: float = 0.15,
+    clear_of: str | None = None,
 ) -> Stage:
     """Carry the held object so that its reference point ``held(env)`` reaches ``goal(env)`` and let go.
 
     The object is raised (straight up) until ``held`` is ``carry`` above the goal, moved across at that
     height, lowered until ``held`` is ``release`` above the goal, released, and the gripper backs off upwards
     by ``retreat``. ``goal`` is evaluated once (when the stage starts); ``jitter_xy`` adds a random offset.
+    With ``clear_of`` (the held object's name) the release point is raised where the open gripper would
+    otherwise come down on a neighbour (then the object drops the rest of the way).
     If ``held`` is farther than ``max_hold_dist`` from the gripper (the grasp failed), the moves end at once.
     Randomised per episode: carry and release heights, the goal offset, the opening time.
     """
@@ -572,7 +572,7 @@ def place_stage(
             memo["goal"] = np.asarray(goal(env), dtype=np.float64) + goal_off
         return memo["goal"]
 
-    def servo(dz: float, rise_only: bool = False):
+    def servo(dz: float, rise_only: bool = False, keep_clear: bool = False):
         def target(env):
             ref = held(env)
             if np.linalg.norm(ref - eef_pos(env)) > max_hold_dist:
@@ -581,7 +581,12 @@ def place_stage(
             if rise_only:
                 err[:2] = 0.0
                 err[2] = max(err[2], 0.0)
-            return eef_pos(env) + err
+            goal = eef_pos(env) + err
+            if keep_clear and clear_of is not None:
+                if "floor" not in memo:  # once, at the start of the descent (the goal is fixed by then)
+                    memo["floor"] = np.array([gripper_floor(env, goal, eef_mat(env)[:, 1], clear_of)])
+                goal[2] = max(goal[2], float(memo["floor"][0]))
+            return goal
 
         return target
 
@@ -615,7 +620,7 @@ def place_stage(
                 rotation=rot(),
             ),
             MoveTo(
-                servo(release_h),
+                servo(release_h, keep_clear=True),
                 CLOSE,
                 gain=style.gain,
                 max_speed=descend_speed * style.speed,
@@ -735,3 +740,24 @@ def clear_height(env: LiberoEnv, obj: str | None, point: Vec, radius: float = 0.
         return -np.inf
     near = box_distance_xy(point, boxes)[0] < radius
     return float(boxes[near, 1, 2].max()) if np.any(near) else -np.inf
+
+
+def gripper_floor(env: LiberoEnv, point: Vec, axis: Vec, exclude: str | None, margin: float = 0.01) -> float:
+    """Lowest gripper-site height at ``point`` (xy; fingers closing along ``axis``) at which every gripper
+    part stays ``margin`` above the obstacles under it (other than ``exclude``'s body tree); -inf if none."""
+    boxes = obstacle_boxes(env, exclude, -np.inf)
+    if len(boxes) == 0:
+        return -np.inf
+    b = np.asarray(axis, dtype=np.float64) * [1, 1, 0]
+    b = b / np.linalg.norm(b)
+    a = np.array([-b[1], b[0], 0.0])
+    t = np.linspace(0.0, 1.0, 5)
+    floor = -np.inf
+    for lo, hi in GRIPPER_PARTS:
+        ua = lo[0] + (hi[0] - lo[0]) * t
+        ub = lo[1] + (hi[1] - lo[1]) * t
+        pts = np.asarray(point)[None, None, :] + ua[:, None, None] * a + ub[None, :, None] * b
+        under = (box_distance_xy(pts.reshape(-1, 3), boxes) < 0.005).any(axis=0)
+        if np.any(under):
+            floor = max(floor, float(boxes[under, 1, 2].max()) - lo[2] + margin)
+    return floor

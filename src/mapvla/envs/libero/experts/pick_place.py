@@ -37,9 +37,7 @@ def collision_geoms(env, obj: str) -> list[int]:
     """MuJoCo ids of the collision geoms on an object's root body."""
     bid = env.robosuite_env.obj_body_id[obj]
     m = env.sim.model
-    return [
-        g for g in range(m.ngeom) if m.geom_bodyid[g] == bid and (m.geom_contype[g] or m.geom_conaffinity[g])
-    ]
+    return [g for g in range(m.ngeom) if m.geom_bodyid[g] == bid and (m.geom_contype[g] or m.geom_conaffinity[g])]
 
 
 def box_geom(env, obj: str) -> tuple[Vec, Vec, Vec]:
@@ -284,7 +282,13 @@ def can_grasp(obj: str):
 
 @register
 class CreamCheeseAndButterInBasket(ScriptedExpert):
-    """Task 1: put both the cream cheese box and the butter in the basket."""
+    """Task 1: put both the cream cheese box and the butter in the basket.
+
+    Both boxes lie flat; each is grasped across its narrow side (the grasp slides or turns a little where
+    the open gripper would hit a neighbour: the milk and orange juice cartons stand close to the cream
+    cheese) and dropped from just above the rim into its own half of the basket (the halves are drawn per
+    episode), so that the second box does not come to rest on the first without touching the basket.
+    """
 
     task_id = 1
 
@@ -298,7 +302,11 @@ class CreamCheeseAndButterInBasket(ScriptedExpert):
 
 @register
 class SoupAndCreamCheeseInBasket(ScriptedExpert):
-    """Task 7: put both the alphabet soup and the cream cheese box in the basket."""
+    """Task 7: put both the alphabet soup and the cream cheese box in the basket.
+
+    The can is grasped upright at mid-height, the box across its narrow side; each is dropped from just
+    above the rim into its own half of the basket.
+    """
 
     task_id = 7
 
@@ -312,22 +320,31 @@ class SoupAndCreamCheeseInBasket(ScriptedExpert):
 
 @register
 class MugsOnPlates(ScriptedExpert):
-    """Task 4: put the white mug on the left plate and the yellow and white mug on the right plate."""
+    """Task 4: put the white mug on the left plate and the yellow and white mug on the right plate.
+
+    Each mug is grasped by its rim, away from the handle (one finger inside the cup), and servoed so that
+    its body origin, which LIBERO's ``On`` tests against the plate's within 3 cm, comes down over the
+    plate's centre.
+    """
 
     task_id = 4
 
     def plan(self, env, rng: np.random.Generator) -> list[Stage]:
         style = Style.draw(rng)
         return mug_on_plate(env, "porcelain_mug_1", "white mug", "plate_1", "left plate", rng, style) + (
-            mug_on_plate(
-                env, "white_yellow_mug_1", "yellow and white mug", "plate_2", "right plate", rng, style
-            )
+            mug_on_plate(env, "white_yellow_mug_1", "yellow and white mug", "plate_2", "right plate", rng, style)
         )
 
 
 @register
 class MugOnPlatePuddingRight(ScriptedExpert):
-    """Task 6: put the white mug on the plate and the chocolate pudding to the right of the plate."""
+    """Task 6: put the white mug on the plate and the chocolate pudding to the right of the plate.
+
+    The mug as in task 4. The pudding goes to LIBERO's ``plate_right_region`` (a 10 cm square on the table;
+    ``On`` wants the pudding inside it and touching the table, not the plate), aimed a little past the
+    square's middle, away from the plate. Its release point is raised where the open hand, 20 cm long along
+    the closing axis, would otherwise come down on the mug just placed.
+    """
 
     task_id = 6
 
@@ -340,7 +357,7 @@ class MugOnPlatePuddingRight(ScriptedExpert):
         def right_of_plate(env):
             # the region is a 10 cm square on the table: aim a little past its middle, away from the plate
             c = site_pos(env, "living_room_table_plate_right_region")
-            return np.array([c[0], c[1] + 0.012, body_pos(env, "plate_1")[2] - 0.002 + half_h])
+            return np.array([c[0], c[1] + 0.018, body_pos(env, "plate_1")[2] - 0.002 + half_h])
 
         return mug_on_plate(env, "porcelain_mug_1", "white mug", "plate_1", "plate", rng, style) + [
             grasp_stage("grasp chocolate pudding", g.point, rng, style, yaw=g.yaw, lift=0.10, clear_of=obj),
@@ -353,6 +370,7 @@ class MugOnPlatePuddingRight(ScriptedExpert):
                 carry=0.12,
                 release=0.012,
                 jitter_xy=0.01,
+                clear_of=obj,
             ),
         ]
 
