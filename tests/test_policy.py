@@ -222,3 +222,16 @@ def test_truncated_weights_give_clear_error(policy, tmp_path):
 def test_config_validation():
     with pytest.raises(ValueError, match="divisible"):
         Pi0TinyConfig(image_size=30)
+
+
+def test_multi_draw_loss_equals_single_draws(policy):
+    inp = make_input(policy)
+    pre = policy.embed_prefix(inp)
+    actions = torch.randn(3, policy.action_horizon, 7)
+    noise = torch.randn(2, 3, policy.action_horizon, 7)
+    tau = torch.rand(2, 3)
+    mask = torch.ones(3, policy.action_horizon, dtype=torch.bool)
+    mask[0, -1] = False
+    multi = policy.flow_matching_loss_multi(pre, inp, actions, noise, tau, mask)
+    single = torch.stack([policy.flow_matching_loss(pre, inp, actions, noise[k], tau[k], mask) for k in range(2)])
+    torch.testing.assert_close(multi, single, atol=1e-5, rtol=1e-5)

@@ -57,7 +57,17 @@ SEED_RULE = (
     "expert rng = default_rng([seed, task, attempt, 1]); evaluation init states are never used"
 )
 #: Settings that change what an attempt produces: a staging folder is only resumed with the same values.
-INVARIANTS = ("suite", "seed", "image_size", "cameras", "max_steps", "keep_failed", "sim_states", "video")
+INVARIANTS = (
+    "suite",
+    "seed",
+    "image_size",
+    "cameras",
+    "max_steps",
+    "keep_failed",
+    "sim_states",
+    "video",
+    "action_noise",
+)
 
 
 class CollectError(RuntimeError):
@@ -77,6 +87,7 @@ class CollectConfig:
     max_attempts: int | None = None  # per task; None: 2 * demos_per_task + 10
     give_up_after: int = 20  # abandon a task whose first this-many attempts all failed
     max_steps: int | None = None  # expert step cap (None: the suite's limit)
+    action_noise: float = 0.2  # std of the executed-action perturbation (ActionNoise); 0: clean executions
     keep_failed: bool = False  # also keep unsuccessful episodes (debugging, tests)
     sim_states: bool = True  # save per-frame simulator states in mapvla/episodes/
     video: VideoConfig = VideoConfig()
@@ -106,16 +117,12 @@ def expert_rng(seed: int, task: int, attempt: int) -> np.random.Generator:
 class LiberoBackend:
     """One LIBERO task and its scripted expert, built once per worker process and task."""
 
-    def __init__(
-        self, suite: str, task_id: int, image_size: int, cameras: Sequence[str], max_steps: int | None
-    ):
+    def __init__(self, suite: str, task_id: int, image_size: int, cameras: Sequence[str], max_steps: int | None):
         from mapvla.envs.libero.env import LiberoConfig, LiberoEnv
         from mapvla.envs.libero.experts.registry import get_expert
 
         self.expert = get_expert(suite, task_id)  # fails fast (KeyError) when the task has no expert
-        self.env = LiberoEnv(
-            LiberoConfig(suite=suite, task_id=task_id, image_size=image_size, cameras=tuple(cameras))
-        )
+        self.env = LiberoEnv(LiberoConfig(suite=suite, task_id=task_id, image_size=image_size, cameras=tuple(cameras)))
         self.instruction = self.env.instruction
         self.max_steps = max_steps
 
@@ -123,11 +130,20 @@ class LiberoBackend:
     def expert_name(self) -> str:
         return type(self.expert).__name__
 
-    def run(self, env_seed: int, rng: np.random.Generator):
-        """One expert episode from the placement of ``env_seed`` (an ``ExpertEpisode`` with sim states)."""
-        from mapvla.envs.libero.experts.run import run_expert
+    def run(self, env_seed: int, rng: np.random.Generator, action_noise: float = 0.0):
+        """One expert episode from the placement of ``env_seed`` (an ``ExpertEpisode`` with sim states);
+        ``action_noise`` perturbs the executed actions (see :class:`~mapvla.envs.libero.experts.run.ActionNoise`)."""
+        from mapvla.envs.libero.experts.run import ActionNoise, run_expert
 
-        return run_expert(self.env, self.expert, rng, seed=env_seed, max_steps=self.max_steps, record=True)
+        return run_expert(
+            self.env,
+            self.expert,
+            rng,
+            seed=env_seed,
+            max_steps=self.max_steps,
+            record=True,
+            noise=ActionNoise(std=action_noise),
+        )
 
     def render(self, sim_states: Sequence[np.ndarray]) -> dict[str, np.ndarray]:
         """Camera images at each recorded state (restored, then rendered); camera -> (T, H, W, 3) uint8."""
@@ -223,7 +239,11 @@ def run_attempt(job: dict) -> dict:
         rec["seconds"] = round(time.time() - t0, 3)
         return rec
     try:
-        ep = backend.run(job["env_seed"], expert_rng(job["seed"], job["task"], job["attempt"]))
+        rng = expert_rng(job["seed"], job["task"], job["attempt"])
+        if job.get("action_noise"):
+            ep = backend.run(job["env_seed"], rng, action_noise=job["action_noise"])
+        else:
+            ep = backend.run(job["env_seed"], rng)
     except Exception as e:  # noqa: BLE001 - a crash mid-episode is a failed attempt
         rec["error"] = f"{type(e).__name__}: {e}"
         rec["traceback"] = traceback.format_exc(limit=6)[-2000:]
@@ -263,9 +283,7 @@ def _stage_episode(job: dict, backend, ep) -> dict:
     rerender_diff = None
     if probe is not None:  # the final state, rendered live and again after restoring: must be identical
         again = backend.render([probe[0]])
-        rerender_diff = max(
-            int(np.abs(again[c][0].astype(int) - probe[1][c].astype(int)).max()) for c in again
-        )
+        rerender_diff = max(int(np.abs(again[c][0].astype(int) - probe[1][c].astype(int)).max()) for c in again)
     t_render, c_render = time.time() - t0, time.process_time() - c0
     video = VideoConfig(**job["video"])
     quality = {}
@@ -444,9 +462,7 @@ def collect(config: CollectConfig) -> dict:
             del st.records[a]
 
     new_records = _run_jobs(config, states, staging)
-    manifest = assemble(
-        out, config=config, saved=saved, new_records=new_records, wall_seconds=time.time() - t_start
-    )
+    manifest = assemble(out, config=config, saved=saved, new_records=new_records, wall_seconds=time.time() - t_start)
     return manifest
 
 
@@ -460,6 +476,7 @@ def _job(config: CollectConfig, task: int, attempt: int, staging: Path) -> dict:
         "image_size": config.image_size,
         "cameras": list(config.cameras),
         "max_steps": config.max_steps,
+        "action_noise": config.action_noise,
         "keep_failed": config.keep_failed,
         "sim_states": config.sim_states,
         "video": asdict(config.video),
@@ -634,9 +651,7 @@ def assemble(
         raise CollectError(f"{out}: no episodes were collected; see {staging / 'attempts.jsonl'}")
     t0 = time.time()
     description = {"collection": {"suite": inv["suite"], "seed": inv["seed"], "manifest": MANIFEST}}
-    with DatasetWriter(
-        out, cameras=inv["cameras"], video=video, overwrite=True, description=description
-    ) as w:
+    with DatasetWriter(out, cameras=inv["cameras"], video=video, overwrite=True, description=description) as w:
         for info in episodes:
             d = Path(info["dir"])
             arr = load_file(str(d / "arrays.safetensors"))
@@ -672,9 +687,7 @@ def assemble(
         by_key[(r["task"], r["attempt"])] = r
     all_records = [by_key[k] for k in sorted(by_key)]
     _write_json(out / ATTEMPTS_JSON, all_records)
-    manifest = _manifest(
-        out, saved, episodes, all_records, new_records, summary, config, wall_seconds, t_assemble
-    )
+    manifest = _manifest(out, saved, episodes, all_records, new_records, summary, config, wall_seconds, t_assemble)
     _write_json(out / MANIFEST, manifest)
     return manifest
 
@@ -825,13 +838,17 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--max-attempts", type=int, default=None, help="per task (default 2 * demos + 10)")
     p.add_argument("--give-up-after", type=int, default=20)
     p.add_argument("--max-steps", type=int, default=None, help="expert step cap (default: the suite's)")
+    p.add_argument(
+        "--action-noise",
+        type=float,
+        default=CollectConfig.action_noise,
+        help="std of the perturbation of executed position actions (recorded actions stay the expert's); 0: off",
+    )
     p.add_argument("--keep-failed", action="store_true", help="also keep unsuccessful episodes")
     p.add_argument("--no-sim-states", action="store_true", help="do not save per-frame simulator states")
     p.add_argument("--crf", type=int, default=VideoConfig.crf)
     p.add_argument("--gop", type=int, default=VideoConfig.gop)
-    p.add_argument(
-        "--assemble-only", action="store_true", help="rebuild the dataset from the staged episodes"
-    )
+    p.add_argument("--assemble-only", action="store_true", help="rebuild the dataset from the staged episodes")
     p.add_argument("--clean-staging", action="store_true", help="delete the staging folder after assembly")
     p.add_argument("--out", required=True)
     p.add_argument("--no-progress", action="store_true")
@@ -850,6 +867,7 @@ def main(argv: list[str] | None = None) -> dict:
         max_attempts=a.max_attempts,
         give_up_after=a.give_up_after,
         max_steps=a.max_steps,
+        action_noise=a.action_noise,
         keep_failed=a.keep_failed,
         sim_states=not a.no_sim_states,
         video=replace(VideoConfig(), crf=a.crf, gop=a.gop),
@@ -869,10 +887,7 @@ def main(argv: list[str] | None = None) -> dict:
         flush=True,
     )
     for t, s in manifest["tasks"].items():
-        print(
-            f"  task {t}: kept {s['kept']}/{s['target']}, attempts {s['attempts']}, "
-            f"successes {s['successes']}"
-        )
+        print(f"  task {t}: kept {s['kept']}/{s['target']}, attempts {s['attempts']}, successes {s['successes']}")
     return manifest
 
 

@@ -140,11 +140,16 @@ def _run(todo, variants, protocol, path, workers, package_size, progress) -> Non
     bar = tqdm(total=len(todo), desc="evaluate", disable=not progress, dynamic_ncols=True)
     with open(path, "a", encoding="utf-8") as f:
         if workers <= 1:
+            import torch
+
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)  # as in the workers: one thread per simulator, no spin-waiting on a busy CPU
             state: dict = {}
             for pk in packages:
                 for rec in _run_package(pk, variants, protocol, state):
                     _write(f, rec, bar)
             _close_state(state)
+            torch.set_num_threads(threads)
         else:
             ctx = mp.get_context("spawn")
             tasks_q, results_q = ctx.Queue(), ctx.Queue()

@@ -298,6 +298,35 @@ class Pi0TinyPolicy(nn.Module):
         m = action_mask.to(err.dtype)
         return (err * m).sum(-1) / m.sum(-1).clamp_min(1.0)
 
+    def flow_matching_loss_multi(
+        self,
+        prefix: PrefixEmbedding,
+        inp: PolicyInput,
+        actions: torch.Tensor,
+        noise: torch.Tensor,
+        time: torch.Tensor,
+        action_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """The loss for ``K`` (noise, time) draws per observation at the cost of one prefix pass.
+
+        ``noise`` (K, B, H, A), ``time`` (K, B); returns (K, B). Equal to K calls of :meth:`flow_matching_loss`
+        (the prefix keys/values do not depend on the suffix), used by training to get more flow-matching
+        signal per vision-encoder and prefix-transformer pass.
+        """
+        k, b = time.shape
+        cache = self.prefix_cache(prefix)
+        cache = [(kk.repeat(k, 1, 1, 1), vv.repeat(k, 1, 1, 1)) for kk, vv in cache]
+        a = self.action_norm.normalize(actions).repeat(k, 1, 1)
+        eps = noise.reshape(k * b, *noise.shape[2:])
+        tau = time.reshape(k * b)
+        x_tau = tau.view(-1, 1, 1) * a + (1.0 - tau.view(-1, 1, 1)) * eps
+        pred = self.denoise(cache, prefix.mask.repeat(k, 1), inp.state.repeat(k, 1), x_tau, tau)
+        err = (pred - (eps - a)).pow(2).mean(-1)
+        if action_mask is None:
+            return err.mean(-1).view(k, b)
+        m = action_mask.to(err.dtype).repeat(k, 1)
+        return ((err * m).sum(-1) / m.sum(-1).clamp_min(1.0)).view(k, b)
+
     @torch.no_grad()
     def sample_actions(
         self, prefix: PrefixEmbedding, inp: PolicyInput, noise: torch.Tensor, num_steps: int | None = None

@@ -36,6 +36,7 @@ class TrainConfig:
     grad_clip: float = 1.0
     ema_decay: float = 0.999
     shift_pad: int = 4  # random-shift augmentation in pixels (at the policy's image size)
+    flow_samples: int = 4  # (noise, time) draws per observation and step, sharing one prefix pass
     seed: int = 0
     checkpoint_every: int = 1000
     log_every: int = 50
@@ -160,16 +161,15 @@ def train_policy(
             b = frames.batch(idx, pcfg.action_horizon)
             inp = policy.prepare_arrays(b["images"], b["states"], b["instructions"])
             inp.images = {c: random_shift(v, cfg.shift_pad, gen) for c, v in inp.images.items()}
-            noise = torch.randn(b["actions"].shape, generator=gen).to(device)
-            tau = policy.sample_time(cfg.batch_size, gen)
-            loss = policy.flow_matching_loss(
-                policy.embed_prefix(inp),
-                inp,
-                b["actions"].to(device),
-                noise,
-                tau,
-                b["action_mask"].to(device),
-            ).mean()
+            k = cfg.flow_samples
+            noise = torch.randn((k, *b["actions"].shape), generator=gen).to(device)
+            tau = policy.sample_time(k * cfg.batch_size, gen).view(k, cfg.batch_size)
+            prefix = policy.embed_prefix(inp)
+            acts, mask = b["actions"].to(device), b["action_mask"].to(device)
+            if k == 1:
+                loss = policy.flow_matching_loss(prefix, inp, acts, noise[0], tau[0], mask).mean()
+            else:
+                loss = policy.flow_matching_loss_multi(prefix, inp, acts, noise, tau, mask).mean()
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, cfg)
             opt.zero_grad(set_to_none=True)

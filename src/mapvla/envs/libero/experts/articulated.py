@@ -1,4 +1,17 @@
-"""Experts for the libero_10 tasks with articulated objects (tasks 2, 3, 8, 9)."""
+"""Experts for the libero_10 tasks with articulated objects (tasks 2, 3, 8, 9).
+
+Besides the building blocks of :mod:`~mapvla.envs.libero.experts.base`, these need the gripper's full
+orientation: :class:`MovePose` servos position and orientation together, the latter as a finger-axis heading
+plus a tilt about the finger axis (fingertips leading), which lets the hand reach into the microwave and push
+the drawer flush. Orientations here are those of the grip site (``gripper0_grip_site``, the frame the OSC
+controller servos; its x axis is the finger axis), which is turned 90 degrees about z from the frame of
+``robot0_eef_quat``. Scene geometry (handles, walls, the door) is read live from the simulator: restoring an
+evaluation init state does not pin the fixtures, whose placement is drawn again at every reset.
+
+Gripper geometry used for clearances (Panda hand, from its collision meshes): the hand spans 10.5 cm either
+side of the grip site along the finger axis, 3.5 cm across it, and from 2.4 to 12.6 cm behind it along the
+fingers; the fingertips end 1.4 cm beyond it.
+"""
 
 from __future__ import annotations
 
@@ -20,6 +33,9 @@ from mapvla.envs.libero.experts.base import (
     body_pos,
     eef_pos,
     joint_qpos,
+    rot_axis,
+    rot_z,
+    rotvec_of,
     site_pos,
 )
 from mapvla.envs.libero.experts.registry import register
@@ -27,20 +43,18 @@ from mapvla.envs.libero.experts.registry import register
 if TYPE_CHECKING:
     from mapvla.envs.libero.env import LiberoEnv
 
-#: OSC_POSE scales a rotation action of 1.0 to 0.5 rad.
-ROT_SCALE = 0.5
 GRIP_SITE = "gripper0_grip_site"
 
 # --------------------------------------------------------------------------- geometry helpers
 
 
-def eef_mat(env: LiberoEnv) -> np.ndarray:
+def grip_mat(env: LiberoEnv) -> np.ndarray:
     """Orientation of the grip site (the frame the OSC controller servos). Its local x is the finger axis."""
     sim = env.sim
     return np.asarray(sim.data.site_xmat[sim.model.site_name2id(GRIP_SITE)], dtype=np.float64).reshape(3, 3).copy()
 
 
-def body_mat(env: LiberoEnv, name: str) -> np.ndarray:
+def frame_of(env: LiberoEnv, name: str) -> np.ndarray:
     """Orientation of a MuJoCo body, or of an object (its ``<name>_main`` body)."""
     sim = env.sim
     names = sim.model.body_names
@@ -55,13 +69,6 @@ def down_mat(finger_angle: float) -> np.ndarray:
     """
     c, s = np.cos(finger_angle), np.sin(finger_angle)
     return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
-
-
-def rot_axis(u: Vec, a: float) -> np.ndarray:
-    """Rotation by ``a`` about the unit axis ``u`` (Rodrigues)."""
-    u = np.asarray(u, dtype=np.float64)
-    k = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
-    return np.eye(3) + np.sin(a) * k + (1.0 - np.cos(a)) * (k @ k)
 
 
 def gripper_mat(angle: float, tilt: float = 0.0) -> np.ndarray:
@@ -79,7 +86,7 @@ def finger_dir(angle: float, tilt: float = 0.0) -> Vec:
 
 
 def finger_angle(env: LiberoEnv) -> float:
-    r = eef_mat(env)
+    r = grip_mat(env)
     return float(np.arctan2(r[1, 0], r[0, 0]))
 
 
@@ -88,38 +95,9 @@ def wrap(a: float, period: float = 2 * np.pi) -> float:
     return float((a + period / 2) % period - period / 2)
 
 
-def axis_angle(r: np.ndarray) -> Vec:
-    """Rotation matrix -> axis-angle 3-vector."""
-    cos = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
-    ang = np.arccos(cos)
-    if ang < 1e-6:
-        return np.zeros(3)
-    if np.pi - ang < 1e-4:  # 180 degrees: axis from the symmetric part
-        m = (r + np.eye(3)) / 2.0
-        axis = m[np.argmax(np.diag(m))]
-        return axis / np.linalg.norm(axis) * ang
-    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]) / (2.0 * np.sin(ang))
-    return axis * ang
-
-
-def rot_z(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def yaw_of(r: np.ndarray) -> float:
     """Heading of a body's local x axis in the table plane."""
     return float(np.arctan2(r[1, 0], r[0, 0]))
-
-
-def orient_action(env: LiberoEnv, angle: float, gain: float = 1.2, max_rot: float = 0.4) -> Vec:
-    """Rotation action that turns the gripper towards pointing down with its finger axis at ``angle``."""
-    err = axis_angle(down_mat(angle) @ eef_mat(env).T)
-    return np.clip(err * gain / ROT_SCALE * ROT_SCALE, -max_rot, max_rot) / ROT_SCALE * ROT_SCALE
-
-
-def orient_error(env: LiberoEnv, angle: float) -> float:
-    return float(np.linalg.norm(axis_angle(down_mat(angle) @ eef_mat(env).T)))
 
 
 # --------------------------------------------------------------------------- primitives
@@ -183,7 +161,7 @@ class MovePose(Primitive):
         if self.track:
             self._resolve(env)
         err = self._goal - eef_pos(env)
-        rot = axis_angle(gripper_mat(self._angle, self._tilt) @ eef_mat(env).T)
+        rot = rotvec_of(gripper_mat(self._angle, self._tilt) @ grip_mat(env).T)
         done = np.linalg.norm(err) < self.tol and np.linalg.norm(rot) < self.ang_tol
         if (self.until is not None and self.until(env)) or self._stalled(env):
             done = True
@@ -235,7 +213,7 @@ class Twist(Primitive):
         goal = self._c + rot_z(turn) @ (self._p0 - self._c)
         a = np.zeros(7)
         a[:3] = np.clip((goal - eef_pos(env)) * self.gain, -1.0, 1.0)
-        rot = axis_angle(down_mat(self._a0 + turn) @ eef_mat(env).T)
+        rot = rotvec_of(down_mat(self._a0 + turn) @ grip_mat(env).T)
         a[3:6] = np.clip(rot * 1.5, -0.6, 0.6)
         a[6] = self.gripper
         return a
@@ -243,7 +221,7 @@ class Twist(Primitive):
 
 @dataclass
 class Hold(Primitive):
-    """Hold the gripper where it is (optionally at a heading) for ``steps`` steps."""
+    """Hold the gripper where it is for ``steps`` steps."""
 
     steps: int
     gripper: float = OPEN
@@ -277,7 +255,7 @@ def geom_box(env: LiberoEnv, name: str) -> tuple[Vec, Vec]:
 
 def local_point(env: LiberoEnv, body: str, offset: Vec) -> Vec:
     """World position of a point given in a body's frame."""
-    return body_pos(env, body) + body_mat(env, body) @ np.asarray(offset, dtype=np.float64)
+    return body_pos(env, body) + frame_of(env, body) @ np.asarray(offset, dtype=np.float64)
 
 
 # --------------------------------------------------------------------------- skills
@@ -291,19 +269,24 @@ def turn_knob(
     grip_geom: str,
     goal: float,
     name: str,
-    grasp_z: float,
+    grasp_dz: float = 0.01,
 ) -> Stage:
-    """Grasp a knob's grip from above, twist it about its vertical axis until ``joint`` reaches ``goal``."""
+    """Grasp a knob's grip (the box geom ``grip_geom``, a fin across the knob's body ``body``) from above,
+    ``grasp_dz`` above its centre, and twist it about its vertical axis until ``joint`` reaches ``goal``.
+
+    The fingers close across the fin: along the knob body's local x axis.
+    """
     speed = rng.uniform(0.7, 1.0)
     hover = rng.uniform(0.06, 0.10)
-    off = np.concatenate([rng.uniform(-0.004, 0.004, 2), [grasp_z + rng.uniform(-0.003, 0.003)]])
+    off = np.concatenate([rng.uniform(-0.004, 0.004, 2), [grasp_dz + rng.uniform(-0.003, 0.003)]])
     approach = np.concatenate([rng.uniform(-0.02, 0.02, 2), [0.0]])
+    up = rng.uniform(0.06, 0.1)
 
     def grip(env):
-        return geom_pos(env, grip_geom) * [1, 1, 0] + off
+        return geom_pos(env, grip_geom) + off
 
     def heading(env):
-        return yaw_of(body_mat(env, body))
+        return yaw_of(frame_of(env, body))
 
     return Stage(
         name,
@@ -313,19 +296,12 @@ def turn_knob(
             Gripper(CLOSE, steps=int(rng.integers(10, 14))),
             Twist(joint, lambda e: body_pos(e, body), goal=goal, lead=rng.uniform(0.3, 0.45), max_steps=90),
             Gripper(OPEN, steps=int(rng.integers(6, 10))),
-            MovePose(
-                lambda e: eef_pos(e) + [0, 0, rng.uniform(0.06, 0.1)],
-                finger_angle,
-                OPEN,
-                max_speed=speed,
-                tol=0.02,
-                max_steps=40,
-            ),
+            MovePose(lambda e: eef_pos(e) + [0, 0, up], finger_angle, OPEN, max_speed=speed, tol=0.02, max_steps=40),
         ],
     )
 
 
-def grasp_stage(
+def grasp_at(
     rng: np.random.Generator,
     *,
     at: Target,
@@ -371,10 +347,10 @@ def grasp_handle(
     """Grasp ``obj`` by a handle: ``handle`` is the grasp point in the object's frame; the fingers close along
     the object's local x axis (across a handle that lies in its local y-z plane)."""
     point = np.asarray(handle, dtype=np.float64) + [0.0, rng.uniform(-jitter, jitter), rng.uniform(-jitter, jitter)]
-    return grasp_stage(
+    return grasp_at(
         rng,
         at=lambda env: local_point(env, obj, point),
-        heading=lambda env: yaw_of(body_mat(env, obj)),
+        heading=lambda env: yaw_of(frame_of(env, obj)),
         name=name,
         lift=lift,
     )
@@ -391,7 +367,9 @@ def place_held(
 ) -> Stage:
     """Carry a grasped ``obj`` so that its body origin comes to ``target`` + ``release`` (height), open, retreat.
 
-    The grasp offset (object origin relative to the gripper) is measured when the stage starts.
+    The grasp offset (object origin relative to the gripper) is measured when the stage starts; while
+    lowering, the target follows the object's actual position, and the gripper opens once the object is
+    within a few millimetres of the target (or after a short wait).
     """
     speed = rng.uniform(0.7, 1.0)
     carry_z = carry + rng.uniform(-0.01, 0.03)
@@ -408,9 +386,12 @@ def place_held(
         off = offset(env)
         return memo["target"] - off + [0, 0, carry_z + rel]
 
-    def lowered(env):
-        off = offset(env)
-        return memo["target"] - off + [0, 0, rel]
+    def lowered(env):  # closed loop on the object itself: a grasped object swings and turns a little
+        offset(env)
+        return memo["target"] - (body_pos(env, obj) - eef_pos(env)) + [0, 0, rel]
+
+    def settled(env):
+        return bool(np.linalg.norm((body_pos(env, obj) - memo["target"])[:2]) < 0.006)
 
     up = rng.uniform(0.08, 0.12)
 
@@ -421,7 +402,8 @@ def place_held(
         name,
         [
             MovePose(above, finger_angle, CLOSE, max_speed=speed, tol=0.015),
-            MovePose(lowered, finger_angle, CLOSE, max_speed=0.5 * speed, tol=0.008, max_steps=70),
+            MovePose(lowered, finger_angle, CLOSE, track=True, max_speed=0.5 * speed, tol=0.008, max_steps=70),
+            MovePose(lowered, finger_angle, CLOSE, track=True, until=settled, gain=8.0, tol=0.0, max_steps=15),
             Gripper(OPEN, steps=int(rng.integers(8, 12))),
             MovePose(retreat, finger_angle, OPEN, max_speed=speed, tol=0.01, max_steps=50),
         ],
@@ -432,11 +414,21 @@ def place_held(
 
 STOVE_ON = 0.5  # FlatStove.turn_on: joint >= 0.5 rad
 MOKA_HANDLE = (0.0, 0.068, 0.04)  # grasp point on a moka pot's handle, in the pot's frame
+MOKA_SPACING = 0.105  # centre to centre, for two pots side by side (bodies about 7 cm across, plus handles)
+COOK_HALF = 0.075  # the cook region's half size: On() wants the pot's origin within it
 
 
 @register
 class StoveOnMokaPot(ScriptedExpert):
-    """Task 2: turn on the stove (twist its knob past 0.5 rad) and put the moka pot on it."""
+    """Task 2: turn on the stove and put the moka pot on it.
+
+    The knob (``flat_stove_1_button``, a hinge about z; off at 0 in every init state, on at >= 0.5 rad) is
+    grasped across its fin and twisted counter-clockwise to 0.75-1 rad (it coasts a little further once let
+    go). The pot is grasped by its handle and set down on the burner (``On`` wants its origin within 7.5 cm
+    of the cook region's centre, in contact with the stove).
+
+    Measured: 50/50 evaluation init states, 254 steps on average (``results/experts.json``); 10/10 seeds.
+    """
 
     task_id = 2
 
@@ -453,7 +445,6 @@ class StoveOnMokaPot(ScriptedExpert):
                 grip_geom="flat_stove_1_g19",
                 goal=rng.uniform(0.75, 1.0),
                 name="turn on stove",
-                grasp_z=0.94,
             ),
             grasp_handle(rng, obj="moka_pot_1", handle=MOKA_HANDLE, name="grasp moka pot"),
             place_held(
@@ -468,11 +459,16 @@ class StoveOnMokaPot(ScriptedExpert):
 
 @register
 class BothMokaPotsOnStove(ScriptedExpert):
-    """Task 8: put both moka pots on the stove (which must be on: all evaluation init states start with the
-    knob already past 0.5 rad, so the knob is turned only if it starts below that).
+    """Task 8: put both moka pots on the stove; the stove must be on too (the third goal conjunct).
 
-    The pots go side by side on the 15 cm cook region, offset diagonally so that the hand lowering the second
-    pot clears the first one's lid and handle.
+    Every evaluation init state (and every fresh placement seen) starts with the knob already on (0.52 to
+    2.05 rad), so the expert leaves it alone; it turns it on first only if it starts below 0.5 rad. The pots
+    go side by side on the 15 cm cook region, offset diagonally so that the hand lowering the second pot
+    clears the first one's lid and handle; the second slot moves away from the first pot if that one ended
+    up closer than planned. Both are carried high enough to pass over a pot already on the stove.
+
+    Measured: 50/50 evaluation init states, 314 steps on average; 10/10 seeds. A pot set down can rock for a
+    step or two, so ``On`` may flicker just after the success step.
     """
 
     task_id = 8
@@ -494,18 +490,32 @@ class BothMokaPotsOnStove(ScriptedExpert):
                     grip_geom="flat_stove_1_g19",
                     goal=rng.uniform(0.75, 1.0),
                     name="turn on stove",
-                    grasp_z=0.94,
                 )
             )
-        for i, pot in enumerate(["moka_pot_1", "moka_pot_2"]):
 
-            def slot(env, pot=pot):
-                return site_pos(env, "flat_stove_1_cook_region") + slots[pot]
+        def first_slot(env):
+            return site_pos(env, "flat_stove_1_cook_region") + slots["moka_pot_1"]
 
+        def second_slot(env):
+            """The nominal slot, moved away from where the first pot actually ended up if that is too close."""
+            centre = site_pos(env, "flat_stove_1_cook_region")
+            slot = centre + slots["moka_pot_2"]
+            first = body_pos(env, "moka_pot_1")
+            away = (slot - first) * [1, 1, 0]
+            gap = np.linalg.norm(away)
+            if 1e-6 < gap < MOKA_SPACING:
+                slot = slot + away / gap * (MOKA_SPACING - gap)
+            lim = COOK_HALF - 0.017
+            slot[:2] = centre[:2] + np.clip(slot[:2] - centre[:2], -lim, lim)
+            return slot
+
+        for i, (pot, slot) in enumerate([("moka_pot_1", first_slot), ("moka_pot_2", second_slot)]):
             which = ["first", "second"][i]
             stages.append(grasp_handle(rng, obj=pot, handle=MOKA_HANDLE, name=f"grasp {which} moka pot"))
             stages.append(
-                place_held(rng, obj=pot, target=slot, release=release, name=f"place {which} moka pot on stove")
+                place_held(
+                    rng, obj=pot, target=slot, release=release, carry=0.16, name=f"place {which} moka pot on stove"
+                )
             )
         return stages
 
@@ -531,7 +541,15 @@ class BowlInDrawerAndClose(ScriptedExpert):
     must pass in front of the middle drawer's handle, which puts its near side over the drawer's front wall.
     So the bowl goes down just in front of that handle; if its near side lands on the wall, the bowl swings
     about the grasp (far side down, under the handle), is slid forward into the drawer and set down flat.
-    The drawer is then pushed shut by its handle (see :func:`push_drawer`).
+    The drawer is then pushed shut by its handle (see :func:`push_drawer`); ``Close`` wants the joint strictly
+    above 0, i.e. flush with the middle drawer.
+
+    Measured: 49/50 evaluation init states, 350 steps on average (up to 436); 10/10 seeds. Failure (init
+    state 43): the drawer opened least (its front wall furthest out) and the bowl came to rest with its near
+    side on the wall's top edge and its far rim against the middle drawer's handle, so it neither swung
+    under the handle nor slid in; let go there, it lay tilted, its rim caught under the cabinet and the
+    drawer jammed a few centimetres short of shut. An active tilt of the bowl (far side down, about 18
+    degrees) would clear that squeeze, at the cost of a hand that leans towards the cabinet front.
     """
 
     task_id = 3
@@ -540,7 +558,7 @@ class BowlInDrawerAndClose(ScriptedExpert):
         bowl = "akita_black_bowl_1"
         grasp = np.asarray(BOWL_GRASP) + [rng.uniform(-0.003, 0.002), 0.0, rng.uniform(-0.003, 0.003)]
         return [
-            grasp_stage(
+            grasp_at(
                 rng, at=lambda e: body_pos(e, bowl) + grasp, heading=lambda e: 0.0, name="grasp black bowl", lift=0.12
             ),
             bowl_into_drawer(rng, bowl=bowl, name="place bowl in drawer"),
@@ -604,9 +622,22 @@ def push_drawer(rng: np.random.Generator, *, name: str) -> Stage:
     axis so that the fingertips lead, and pushes until the joint passes the closed threshold. (Tilting near
     the drawer's open position instead swings the robot's wrist into the wine rack.)
     """
-    tilt = rng.uniform(np.radians(52), np.radians(62))
+    tilt_mag = rng.uniform(np.radians(52), np.radians(62))
     speed = rng.uniform(0.6, 0.9)
-    d = finger_dir(0.0, tilt)
+    branch: dict[str, float] = {}
+
+    def x_axis(env):
+        """Finger axis along x, whichever of its two headings the gripper is nearer to (turning the wrist by
+        half a turn flings the arm about); the tilt's sign then makes the fingertips lead towards +y."""
+        if "a" not in branch:
+            branch["a"] = 0.0 if abs(wrap(finger_angle(env))) <= np.pi / 2 else np.pi
+            branch["tilt"] = tilt_mag if branch["a"] == 0.0 else -tilt_mag
+        return branch["a"]
+
+    def tilt(env):
+        x_axis(env)
+        return branch["tilt"]
+
     tip = 0.012  # grip site to fingertip along the fingers
     dx = rng.uniform(-0.02, 0.02)
     dz = rng.uniform(-0.003, 0.003)
@@ -621,12 +652,11 @@ def push_drawer(rng: np.random.Generator, *, name: str) -> Stage:
         return lambda env: face(env) + [0.0, -0.014 + offset, 0.0]
 
     def tilted(offset):
-        return lambda env: face(env) + [0.0, offset, 0.0] - d * tip
+        return lambda env: face(env) + [0.0, offset, 0.0] - finger_dir(x_axis(env), tilt(env)) * tip
 
     def q(env):
         return joint_qpos(env, DRAWER_JOINT)
 
-    x_axis = lambda env: 0.0  # noqa: E731 - the finger axis stays along x throughout
     kw = dict(symmetric=False, ang_tol=0.08)
     pre = rng.uniform(0.03, 0.05)
     return Stage(
@@ -722,6 +752,15 @@ class MugInMicrowaveAndClose(ScriptedExpert):
     and above the opening while the mug goes in. Along x the 21 cm wide hand must then pass between the open
     door and the control panel. The door is closed by pushing its handle along its arc, the gripper's finger
     axis turning with the door so the thin side of the hand faces it.
+
+    A mug standing far from the robot is out of reach of the tilted grasp (the arm would be stretched out);
+    it is first moved closer with an upright grasp of its handle (inside the "grasp mug" stage).
+
+    Measured: 49/50 evaluation init states, 376 steps on average (one success took all 520); 10/10 seeds. Failure (init
+    state 37): the door is open least of all (-1.32 rad, so its inner face slants across the front of the
+    opening and the hand has to pass it well to the right) and the mug stands furthest from the robot; with
+    the gripper tilted, that path is at the edge of the arm's reach, the carry stalls and the episode runs
+    out of steps before the mug is in. Opening the door wider first would avoid it.
     """
 
     task_id = 9
@@ -759,7 +798,7 @@ def grasp_mug_handle(rng: np.random.Generator, *, tilt: float, reposition: bool,
 
     def heading(env):  # finger axis across the handle, tilt towards the mug's body
         if "a" not in memo:
-            to_body = body_mat(env, MUG) @ [-1.0, 0.0, 0.0]
+            to_body = frame_of(env, MUG) @ [-1.0, 0.0, 0.0]
             memo["a"] = float(np.arctan2(-to_body[0], to_body[1]))
         return memo["a"]
 
@@ -799,7 +838,7 @@ def move_mug_closer(rng: np.random.Generator) -> list[Primitive]:
         return local_point(env, MUG, MUG_HANDLE_TOP)
 
     def across(env):  # finger axis across the handle: the heading the tilted grasp uses after this
-        to_body = body_mat(env, MUG) @ [-1.0, 0.0, 0.0]
+        to_body = frame_of(env, MUG) @ [-1.0, 0.0, 0.0]
         return float(np.arctan2(-to_body[0], to_body[1]))
 
     def carry(dz):
@@ -862,7 +901,7 @@ def mug_into_microwave(rng: np.random.Generator, *, tilt: float, name: str) -> S
     def setup(env):
         if "pts" in memo:
             return
-        r_mw = body_mat(env, MICROWAVE)
+        r_mw = frame_of(env, MICROWAVE)
         off = r_mw.T @ (eef_pos(env) - local_point(env, MUG, MUG_RING))  # gripper from the mug's ring centre
         memo["angle"] = finger_angle(env)
         theta = joint_qpos(env, MW_JOINT)
@@ -898,14 +937,16 @@ def mug_into_microwave(rng: np.random.Generator, *, tilt: float, name: str) -> S
         d = finger_dir(memo["angle"], tilt)
         return eef_pos(env) - d * 0.06 + [0, -0.05, 0.02]
 
-    def pose(target, grip, sp, tol, steps):
-        return MovePose(target, angle, grip, tilt=tilt, max_speed=sp, tol=tol, max_steps=steps, symmetric=False)
+    def pose(target, grip, sp, tol, steps, stall=0):
+        return MovePose(
+            target, angle, grip, tilt=tilt, max_speed=sp, tol=tol, max_steps=steps, symmetric=False, stall_steps=stall
+        )
 
     return Stage(
         name,
         [
-            pose(waypoint(0), CLOSE, speed, 0.015, 150),
-            pose(waypoint(1), CLOSE, 0.7 * speed, 0.01, 60),
+            pose(waypoint(0), CLOSE, speed, 0.015, 150, stall=15),
+            pose(waypoint(1), CLOSE, 0.7 * speed, 0.01, 60, stall=15),
             pose(waypoint(2), CLOSE, 0.5 * speed, 0.008, 80),
             pose(waypoint(3), CLOSE, 0.4 * speed, 0.006, 40),
             Gripper(OPEN, steps=int(rng.integers(8, 12))),
@@ -933,7 +974,7 @@ def close_door(rng: np.random.Generator, *, name: str) -> Stage:
     def outside(env, extra, turn=0.0):
         """Grip site on the outer side of the door handle, with the door turned further by ``turn``."""
         hinge = body_pos(env, MW_DOOR)
-        r = body_mat(env, MW_DOOR) @ rot_z(turn)
+        r = frame_of(env, MW_DOOR) @ rot_z(turn)
         handle = hinge + r @ MW_DOOR_HANDLE
         outward = r @ [0.0, -1.0, 0.0]
         return handle + outward * (gap + extra) + [0.0, 0.0, dz]
@@ -945,7 +986,7 @@ def close_door(rng: np.random.Generator, *, name: str) -> Stage:
         """Finger axis along the door, so the hand's thin side faces it; of the two equivalent headings the one
         pointing from the door's free end to its hinge, which keeps the wrist's last joint within its range
         as the door turns shut (the other one runs into it)."""
-        d = body_mat(env, MW_DOOR) @ rot_z(turn) @ [-1.0, 0.0, 0.0]
+        d = frame_of(env, MW_DOOR) @ rot_z(turn) @ [-1.0, 0.0, 0.0]
         return float(np.arctan2(d[1], d[0]))
 
     return Stage(
@@ -995,18 +1036,3 @@ def close_door(rng: np.random.Generator, *, name: str) -> Stage:
             ),
         ],
     )
-
-
-__all__ = [
-    "CLOSE",
-    "OPEN",
-    "Gripper",
-    "MovePose",
-    "Twist",
-    "body_mat",
-    "body_pos",
-    "site_pos",
-    "register",
-    "ScriptedExpert",
-    "Stage",
-]

@@ -469,20 +469,26 @@ def grasp_stage(
     close_steps: tuple[int, int] = (10, 14),
     rot_tol: float = 0.06,
     clear_of: str | None = None,
+    pregrasp: float = 0.035,
 ) -> Stage:
     """Approach ``grasp_point`` from above (turned to ``yaw`` on the way), descend, close, lift by ``lift``.
+
+    The descent first lines the gripper up over the grasp point ``pregrasp`` (plus a little) above it, then
+    goes straight down, so an approach from off to the side cannot bring a finger down on the object.
 
     ``grasp_point(env)`` is where the gripper site should be when the fingers close; it is evaluated at the
     start of each primitive (so it follows an object nudged on the way), the approach point at every step
     (objects may still be settling when an episode starts). With ``clear_of`` (the grasped object's name)
     the approach point is raised above the other objects around the grasp point, so the fingers do not come
-    down on a tall neighbour. Randomised per episode: a small offset of the grasp point, the approach
-    point's offset and height, the lift height, the closing time.
+    down on a tall neighbour, and on the way there the gripper keeps above what lies under it.
+    Randomised per episode: a small offset of the grasp point, the approach point's offset and height, the
+    lift height, the closing time.
     """
     off = np.concatenate([jitter(rng, offset, 2), [0.0]])
     appr = np.concatenate([jitter(rng, approach, 2), [0.0]])
     hov = hover + rng.uniform(-0.02, 0.03)
     lift_h = lift + rng.uniform(-0.01, 0.03)
+    pre_h = pregrasp + rng.uniform(0.0, 0.015)
     memo: dict[str, Vec] = {}
 
     def rot(track: bool = False) -> Orient | None:
@@ -496,7 +502,12 @@ def grasp_stage(
         p = grasp_point(env) + off + appr + [0, 0, hov]
         if clear_of is not None:
             p[2] = max(p[2], clear_height(env, clear_of, p - [0, 0, hov]) + 0.04)
+            # on the way, stay above whatever is under the gripper (a basket's rim, say)
+            p[2] = max(p[2], gripper_floor(env, eef_pos(env), eef_mat(env)[:, 1], clear_of, margin=0.02))
         return p
+
+    def over(env):
+        return grasp_point(env) + off + [0, 0, min(pre_h, hov)]
 
     def at(env):
         memo["grasp"] = grasp_point(env) + off
@@ -520,12 +531,21 @@ def grasp_stage(
                 track=True,
             ),
             MoveTo(
+                over,
+                OPEN,
+                gain=style.gain,
+                max_speed=descend_speed * style.speed,
+                tol=0.006,
+                max_steps=80,
+                rotation=rot(),
+            ),
+            MoveTo(
                 at,
                 OPEN,
                 gain=style.gain,
                 max_speed=descend_speed * style.speed,
                 tol=0.008,
-                max_steps=120,
+                max_steps=100,
                 rotation=rot(),
             ),
             Gripper(CLOSE, steps=int(rng.integers(*close_steps))),

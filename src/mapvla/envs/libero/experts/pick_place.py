@@ -23,7 +23,6 @@ from mapvla.envs.libero.experts.base import (
     eef_pos,
     eef_yaw,
     grasp_stage,
-    pick_and_place,
     place_stage,
     site_pos,
     yaw_orient,
@@ -52,70 +51,62 @@ def box_geom(env, obj: str) -> tuple[Vec, Vec, Vec]:
     return centre, axes, np.asarray(m.geom_size[g][:3], dtype=np.float64).copy()
 
 
-def box_top(env, obj: str) -> float:
-    centre, axes, half = box_geom(env, obj)
-    return float(centre[2] + np.abs(axes[2]) @ half)
-
-
 def box_half_height(env, obj: str) -> float:
     _, axes, half = box_geom(env, obj)
     return float(np.abs(axes[2]) @ half)
-
-
-def box_thin_axis(env, obj: str) -> Vec:
-    """The box's shortest horizontal axis (the direction to close the fingers along)."""
-    _, axes, half = box_geom(env, obj)
-    horizontal = [i for i in range(3) if abs(axes[2, i]) < 0.7]
-    i = min(horizontal, key=lambda k: half[k])
-    return axes[:, i]
 
 
 def box_centre(env, obj: str) -> Vec:
     return box_geom(env, obj)[0]
 
 
-def box_yaw(obj: str):
-    return lambda env: closing_yaw(box_thin_axis(env, obj))
-
-
-# --------------------------------------------------------------------------- experts
-
-
-@register
-class SoupAndSauceInBasket(ScriptedExpert):
-    """Task 0: put both the alphabet soup and the tomato sauce in the basket."""
-
-    task_id = 0
-
-    def plan(self, env, rng: np.random.Generator) -> list[Stage]:
-        def basket(env):
-            return body_pos(env, "basket_1") + np.concatenate([rng.uniform(-0.02, 0.02, 2), [0.0]])
-
-        return pick_and_place("alphabet_soup_1", basket, rng, grasp_dz=0.0) + pick_and_place(
-            "tomato_sauce_1", basket, rng, grasp_dz=0.0
-        )
+# --------------------------------------------------------------------------- grasps and placements
 
 
 OPEN_GAP = 0.076  # distance between the open finger pads
 
 
-class BoxGrasp:
-    """Top-down grasp of a box-shaped object across its narrow side, chosen to keep the open gripper clear
-    of neighbours: the grasp may slide along either horizontal axis and turn by up to ``max_turn`` (rad)
-    while the box still fits between the fingers. ``point`` and ``yaw`` share one plan, made again when
-    ``replan_s`` of simulated time have passed."""
+class PlannedGrasp:
+    """A top-down grasp chosen by :func:`choose_grasp` among :meth:`candidates` (``(point, closing axis,
+    cost)``). ``point`` and ``yaw`` share one plan, made again when ``replan_s`` of simulated time have
+    passed (objects may still move when an episode starts)."""
 
     replan_s = 0.2
 
-    def __init__(self, obj: str, dz: float = 0.002, max_turn: float = 0.35):
-        self.obj, self.dz, self.max_turn = obj, dz, max_turn
+    def __init__(self, obj: str):
+        self.obj = obj
         self._time: float | None = None
         self._plan: tuple[Vec, Vec] | None = None
+
+    def candidates(self, env) -> list[tuple[Vec, Vec, float]]:
+        raise NotImplementedError
 
     def plan(self, env) -> tuple[Vec, Vec]:
         t = float(env.sim.data.time)
         if self._plan is not None and self._time is not None and 0.0 <= t - self._time < self.replan_s:
             return self._plan
+        self._plan = choose_grasp(env, self.obj, self.candidates(env))
+        self._time = t
+        return self._plan
+
+    def point(self, env) -> Vec:
+        return self.plan(env)[0]
+
+    def yaw(self, env) -> float:
+        return closing_yaw(self.plan(env)[1], near=eef_yaw(env))
+
+
+class BoxGrasp(PlannedGrasp):
+    """Top-down grasp of a box-shaped object across its narrow side, chosen to keep the open gripper clear
+    of neighbours: the grasp may slide along either horizontal axis and turn by up to ``max_turn`` (rad)
+    while the box still fits between the fingers. ``dz``: grasp height above the box's centre (at least
+    1.2 cm above its bottom)."""
+
+    def __init__(self, obj: str, dz: float = 0.002, max_turn: float = 0.35):
+        super().__init__(obj)
+        self.dz, self.max_turn = dz, max_turn
+
+    def candidates(self, env) -> list[tuple[Vec, Vec, float]]:
         centre, axes, half = box_geom(env, self.obj)
         horizontal = sorted((i for i in range(3) if abs(axes[2, i]) < 0.7), key=lambda k: half[k])
         short, long_ = horizontal[0], horizontal[-1]
@@ -135,15 +126,7 @@ class BoxGrasp:
                 for tt in np.linspace(-t_max, t_max, 5):
                     cost = 0.05 * (abs(s) + abs(tt)) + 0.004 * abs(turn)
                     cands.append((base + s * u + tt * v, ut, cost))
-        self._plan = choose_grasp(env, self.obj, cands)
-        self._time = t
-        return self._plan
-
-    def point(self, env) -> Vec:
-        return self.plan(env)[0]
-
-    def yaw(self, env) -> float:
-        return closing_yaw(self.plan(env)[1], near=eef_yaw(env))
+        return cands
 
 
 @dataclass(frozen=True)
@@ -163,6 +146,10 @@ MUGS = {
 }
 
 
+#: Top of a plate's flat centre above its body origin.
+PLATE_TOP = 0.006
+
+
 def mug_shape(obj: str) -> MugShape:
     kind = obj.rsplit("_", 1)[0]
     if kind not in MUGS:
@@ -170,26 +157,20 @@ def mug_shape(obj: str) -> MugShape:
     return MUGS[kind]
 
 
-class MugGrasp:
+class MugGrasp(PlannedGrasp):
     """Top-down grasp of a mug's rim, one finger inside the cup, closing radially. The rim point is chosen
     within ``spread`` (rad) of the side opposite the handle, keeping the open gripper clear of neighbours.
     ``depth``: how far below the rim the gripper site closes."""
 
-    replan_s = 0.2
-
     def __init__(self, obj: str, depth: float = 0.016, spread: float = 1.2):
-        self.obj, self.shape, self.depth, self.spread = obj, mug_shape(obj), depth, spread
-        self._time: float | None = None
-        self._plan: tuple[Vec, Vec] | None = None
+        super().__init__(obj)
+        self.shape, self.depth, self.spread = mug_shape(obj), depth, spread
 
     def cup_centre(self, env) -> Vec:
         rot = body_mat(env, self.obj)
         return body_pos(env, self.obj) + rot @ [*self.shape.centre, 0.0]
 
-    def plan(self, env) -> tuple[Vec, Vec]:
-        t = float(env.sim.data.time)
-        if self._plan is not None and self._time is not None and 0.0 <= t - self._time < self.replan_s:
-            return self._plan
+    def candidates(self, env) -> list[tuple[Vec, Vec, float]]:
         rot = body_mat(env, self.obj)
         centre = self.cup_centre(env)
         handle = rot @ [*self.shape.handle, 0.0]
@@ -201,15 +182,7 @@ class MugGrasp:
             p = centre + self.shape.radius * u
             p[2] = top - self.depth
             cands.append((p, u, 0.004 * abs(phi)))
-        self._plan = choose_grasp(env, self.obj, cands)
-        self._time = t
-        return self._plan
-
-    def point(self, env) -> Vec:
-        return self.plan(env)[0]
-
-    def yaw(self, env) -> float:
-        return closing_yaw(self.plan(env)[1], near=eef_yaw(env))
+        return cands
 
 
 def mug_on_plate(env, mug: str, label: str, plate: str, plate_label: str, rng, style: Style) -> list[Stage]:
@@ -233,10 +206,6 @@ def mug_on_plate(env, mug: str, label: str, plate: str, plate_label: str, rng, s
             jitter_xy=0.008,
         ),
     ]
-
-
-#: Top of a plate's flat centre above its body origin.
-PLATE_TOP = 0.006
 
 
 #: Basket geometry above its body origin: top of the bottom panel, top of the rim.
@@ -275,9 +244,47 @@ def box_grasp(obj: str):
     return g.point, g.yaw
 
 
+class CanGrasp(PlannedGrasp):
+    """Top-down grasp of an upright can (a round object) at its body origin, mid-height: any closing axis
+    holds it, so the axis is turned (from world y) to keep the open gripper clear of neighbours."""
+
+    def __init__(self, obj: str, dz: float = 0.0, max_turn: float = np.pi / 2):
+        super().__init__(obj)
+        self.dz, self.max_turn = dz, max_turn
+
+    def candidates(self, env) -> list[tuple[Vec, Vec, float]]:
+        p = body_pos(env, self.obj) + [0, 0, self.dz]
+        cands = []
+        for turn in np.linspace(-self.max_turn, self.max_turn, 13)[1:]:  # -90 and +90 degrees are the same
+            u = np.array([-np.sin(turn), np.cos(turn), 0.0])
+            cands.append((p, u, 0.004 * abs(turn)))
+        return cands
+
+
 def can_grasp(obj: str):
-    """An upright can: grasped at its body origin (mid-height), fingers along world y."""
-    return (lambda env: body_pos(env, obj)), None
+    g = CanGrasp(obj)
+    return g.point, g.yaw
+
+
+# --------------------------------------------------------------------------- experts
+
+
+@register
+class SoupAndSauceInBasket(ScriptedExpert):
+    """Task 0: put both the alphabet soup and the tomato sauce in the basket.
+
+    Each can is grasped upright at mid-height (the closing axis turned away from neighbours) and dropped
+    from just above the rim into its own half of the basket.
+    """
+
+    task_id = 0
+
+    def plan(self, env, rng: np.random.Generator) -> list[Stage]:
+        style = Style.draw(rng)
+        side = float(rng.choice([-1.0, 1.0]))
+        return into_basket(
+            env, "alphabet_soup_1", "alphabet soup", side, rng, style, can_grasp("alphabet_soup_1")
+        ) + into_basket(env, "tomato_sauce_1", "tomato sauce", -side, rng, style, can_grasp("tomato_sauce_1"))
 
 
 @register

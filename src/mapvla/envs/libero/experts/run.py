@@ -13,6 +13,35 @@ from mapvla.envs.libero.experts.base import ScriptedExpert
 NOOP_TOL = 1e-4
 
 
+@dataclass(frozen=True)
+class ActionNoise:
+    """Perturbation of the *executed* position action, while the expert's own action is what is recorded.
+
+    The noise is an AR(1) process (correlation ``rho`` per step, stationary std ``std`` in action units; 1.0 =
+    5 cm per step), scaled by the expert's commanded speed (``min(1, |a_pos| / full_speed)``), so it vanishes
+    when the expert holds still (grasping, releasing) and near the end of fine approaches. The closed-loop
+    expert corrects the drift, so demonstrations show recoveries from states a little off the nominal path:
+    the usual remedy for compounding errors of policies cloned from scripted experts. Rotation and gripper
+    are never perturbed. Off (``std=0``) by default here; data collection turns it on.
+    """
+
+    std: float = 0.0
+    rho: float = 0.8
+    full_speed: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.std < 0 or not 0 <= self.rho < 1 or self.full_speed <= 0:
+            raise ValueError(f"ActionNoise: need std >= 0, 0 <= rho < 1, full_speed > 0; got {self}")
+
+    def perturb(self, action: np.ndarray, state: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """One step: returns the executed action and the new noise state (3,)."""
+        state = self.rho * state + np.sqrt(1 - self.rho**2) * self.std * rng.standard_normal(3)
+        speed = min(1.0, float(np.linalg.norm(action[:3])) / self.full_speed)
+        executed = np.array(action, dtype=np.float64, copy=True)
+        executed[:3] = np.clip(executed[:3] + speed * state, -1.0, 1.0)
+        return executed, state
+
+
 @dataclass
 class ExpertEpisode:
     """What one expert episode produced. Arrays are per kept step (no-op steps dropped when recording)."""
@@ -47,13 +76,21 @@ def run_expert(
     record: bool = False,
     drop_noops: bool = True,
     extra_steps: int = 5,
+    noise: ActionNoise = ActionNoise(),
 ) -> ExpertEpisode:
-    """Run ``expert`` for one episode. Stops ``extra_steps`` after success (or at ``max_steps``)."""
+    """Run ``expert`` for one episode. Stops ``extra_steps`` after success (or at ``max_steps``).
+
+    With ``noise``, the executed position action is perturbed (see :class:`ActionNoise`); the recorded action
+    is always the expert's own. The noise draws from ``rng`` after the expert's plan, so a zero-noise run and
+    a noisy run of the same seed share the plan's randomisation.
+    """
     max_steps = env.max_steps if max_steps is None else max_steps
     obs = env.reset(init_state=init_state, seed=seed, render=False)
     expert.reset(env, rng)
     rec: dict[str, list] = {k: [] for k in ("s", "a", "k", "p", "q", "g", "sim", "goal")}
     success, steps, after, prev_g, error = False, 0, 0, None, None
+    n = np.zeros(3)
+    noise_rng = np.random.default_rng(rng.integers(2**63)) if noise.std > 0 else None
     while steps < max_steps:
         action, stage = expert.act(env)
         keep = not (drop_noops and is_noop(action, prev_g))
@@ -67,8 +104,11 @@ def run_expert(
             rec["sim"].append(env.get_sim_state())
             rec["goal"].append(env.goal_progress())
         prev_g = action[6]
+        executed = action
+        if noise_rng is not None:
+            executed, n = noise.perturb(action, n, noise_rng)
         try:
-            res = env.step(action)
+            res = env.step(executed)
         except SimulatorError as e:
             error = str(e)
             break
