@@ -341,9 +341,7 @@ def main(argv=None) -> int:
     for name, feats_setting in (("all_8d", ALL_COLUMNS), ("default", DEFAULT_RETRIEVAL_FEATURES)):
         rows = {}
         for n_demos, labs in ((38, seg38.labels), (50, seg.labels)):
-            rows[str(n_demos)] = latency_at(
-                n_demos, demos, labs, probes, feats_setting, args.loop_queries, rng
-            )
+            rows[str(n_demos)] = latency_at(n_demos, demos, labs, probes, feats_setting, args.loop_queries, rng)
         latency[name] = rows
 
     # ---- leave-one-out stage retrieval accuracy (synthetic: informative only)
@@ -393,9 +391,7 @@ def main(argv=None) -> int:
     print(f"load average before/after: {load_before[0]:.2f} / {result['load_average_after'][0]:.2f}")
     print()
     print("per query, ms (wall = perf_counter, cpu = thread CPU time); all-cand = no stage restriction;")
-    print(
-        "win-matrix = stage-sorted window-matrix product; loop = per-window Python loop; x = loop / Retriever"
-    )
+    print("win-matrix = stage-sorted window-matrix product; loop = per-window Python loop; x = loop / Retriever")
     cols = [
         "features",
         "demos",

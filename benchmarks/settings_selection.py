@@ -80,7 +80,8 @@ def main(argv=None) -> None:
         return {k: float(np.mean(v)) for k, v in acc.items()}
 
     seg_summary = mean_over_tasks(
-        out["segmentation"], lambda rows: [(f"eps={r['epsilon']} gripper={r['force_gripper']}", r) for r in rows],
+        out["segmentation"],
+        lambda rows: [(f"eps={r['epsilon']} gripper={r['force_gripper']}", r) for r in rows],
         "accuracy",
     )
     seg_ari = mean_over_tasks(

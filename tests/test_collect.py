@@ -32,6 +32,7 @@ class FakeBackend:
 
     plan: dict[int, str] = {}
     calls: list[tuple[int, int]] = []
+    noise: list[float] = []
 
     def __init__(self, suite, task_id, image_size, cameras, max_steps):
         if task_id == 99:
@@ -40,8 +41,9 @@ class FakeBackend:
         self.instruction = f"fake task {task_id}"
         self.expert_name = "FakeExpert"
 
-    def run(self, env_seed, rng):
+    def run(self, env_seed, rng, action_noise=0.0):
         FakeBackend.calls.append((self.task, env_seed))
+        FakeBackend.noise.append(action_noise)
         what = FakeBackend.plan.get(env_seed, "fail" if self.task == 7 else "ok")
         if what == "crash":
             raise SimulatorError(f"libero_10 task {self.task}: simulator failed: boom")
@@ -70,9 +72,7 @@ class FakeBackend:
             frames = []
             for s in sim_states:
                 v = float(s[0])
-                img = np.stack(
-                    [(xx * 4 + v * 7) % 256, (yy * 4 + 40 * c) % 256, np.full_like(xx, 90 + c * 50)], -1
-                )
+                img = np.stack([(xx * 4 + v * 7) % 256, (yy * 4 + 40 * c) % 256, np.full_like(xx, 90 + c * 50)], -1)
                 frames.append(img.astype(np.uint8))
             out[cam] = np.stack(frames)
         return out
@@ -88,6 +88,7 @@ BACKEND = f"{FakeBackend.__module__}:FakeBackend"
 def _reset_fake():
     FakeBackend.plan = {}
     FakeBackend.calls = []
+    FakeBackend.noise = []
     yield
 
 
@@ -118,6 +119,7 @@ def test_collect_keeps_successes_and_records_failures(tmp_path):
     manifest = collect(config(tmp_path / "ds"))
     ds = open_dataset(tmp_path / "ds")
     assert len(ds) == 6
+    assert set(FakeBackend.noise) == {CollectConfig.action_noise}  # the executed-action noise reaches the expert
     t0 = ds.episodes_for_task(task_id=0)
     assert [ds.meta(i).seed for i in t0] == [s(0), s(3), s(4)]  # attempt 1 failed, attempt 2 crashed
     assert [ds.meta(i).meta["attempt"] for i in t0] == [0, 3, 4]
@@ -128,9 +130,7 @@ def test_collect_keeps_successes_and_records_failures(tmp_path):
     assert ex["sim_states"].shape == (len(ep), 5) and ex["goal_progress"].dtype == np.uint8
 
     attempts = json.loads((tmp_path / "ds" / ATTEMPTS_JSON).read_text())
-    assert [(r["task"], r["attempt"]) for r in attempts] == [(0, a) for a in range(5)] + [
-        (1, a) for a in range(3)
-    ]
+    assert [(r["task"], r["attempt"]) for r in attempts] == [(0, a) for a in range(5)] + [(1, a) for a in range(3)]
     crash = attempts[2]
     assert not crash["success"] and "SimulatorError" in crash["error"] and "boom" in crash["error"]
     assert not attempts[1]["success"] and attempts[1]["error"] is None and attempts[1]["steps"] > 0
@@ -143,9 +143,7 @@ def test_collect_keeps_successes_and_records_failures(tmp_path):
     assert manifest["psnr_db"]["agentview"]["episodes"] == 6
     for key in ("command", "code_version", "date", "machine", "timing", "seed_rule"):
         assert key in manifest
-    assert (
-        json.loads((tmp_path / "ds" / MANIFEST).read_text())["checksum_sha256"] == manifest["checksum_sha256"]
-    )
+    assert json.loads((tmp_path / "ds" / MANIFEST).read_text())["checksum_sha256"] == manifest["checksum_sha256"]
 
 
 def test_rerun_skips_finished_attempts_and_extends(tmp_path):

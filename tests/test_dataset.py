@@ -69,9 +69,7 @@ def make_episode(i: int, t: int, task: int, images: bool = True, size: int = SIZ
 def written(tmp_path_factory):
     root = tmp_path_factory.mktemp("ds") / "demo"
     eps = [make_episode(i, 20 + 7 * i, task=i % 2) for i in range(4)]
-    extras = {
-        i: {"sim_states": np.random.default_rng(i).normal(size=(len(e), 11))} for i, e in enumerate(eps)
-    }
+    extras = {i: {"sim_states": np.random.default_rng(i).normal(size=(len(e), 11))} for i, e in enumerate(eps)}
     with DatasetWriter(root) as w:
         for i, e in enumerate(eps):
             w.add_episode(e, extras=extras[i])
@@ -187,9 +185,7 @@ def test_lerobot_v3_layout(written):
     stats = json.loads((root / "meta/stats.json").read_text())
     assert np.array(stats["observation.images.wrist"]["mean"]).shape == (3, 1, 1)
     assert set(stats["action"]) >= {"min", "max", "mean", "std", "count", "q01", "q99"}
-    np.testing.assert_allclose(
-        stats["action"]["mean"], np.concatenate([e.actions for e in eps]).mean(0), rtol=1e-5
-    )
+    np.testing.assert_allclose(stats["action"]["mean"], np.concatenate([e.actions for e in eps]).mean(0), rtol=1e-5)
 
     data = pq.read_table(root / "data/chunk-000/file-000.parquet")
     assert pa.types.is_fixed_size_list(data.schema.field("observation.state").type)
@@ -297,10 +293,7 @@ def write_foreign_dataset(root: Path, lengths=(5, 4)) -> list[np.ndarray]:
         },
         "observation.state": {"dtype": "float32", "shape": [8], "names": {"motors": list("abcdefgh")}},
         "actions": {"dtype": "float32", "shape": [7], "names": None},
-        **{
-            k: {"dtype": "int64", "shape": [1], "names": None}
-            for k in ("frame_index", "episode_index", "index")
-        },
+        **{k: {"dtype": "int64", "shape": [1], "names": None} for k in ("frame_index", "episode_index", "index")},
         "task_index": {"dtype": "int64", "shape": [1], "names": None},
         "timestamp": {"dtype": "float32", "shape": [1], "names": None},
     }
@@ -419,9 +412,7 @@ def test_episode_whose_lengths_disagree(written, tmp_path):
     shutil.copytree(written[0], root)
     _rewrite_episodes(root, shift)
     ds = open_dataset(root)
-    with pytest.raises(
-        DatasetError, match=r"episode 2: data/chunk-000/file-000.parquet has \d+ frames for it"
-    ):
+    with pytest.raises(DatasetError, match=r"episode 2: data/chunk-000/file-000.parquet has \d+ frames for it"):
         ds.episode(2, images=False)
     ds.episode(1, images=False)  # the others still read
 

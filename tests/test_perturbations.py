@@ -163,9 +163,7 @@ def test_defocus_blurs_and_keeps_flat_images():
     images = scene_images()
     sharp = images["agentview"].astype(float)
     for kernel in ("disk", "gaussian"):
-        blurred = (
-            Defocus(kernel=kernel).apply_images(images, np.random.default_rng(0))["agentview"].astype(float)
-        )
+        blurred = Defocus(kernel=kernel).apply_images(images, np.random.default_rng(0))["agentview"].astype(float)
         # blur removes high-frequency energy: neighbour differences shrink
         assert np.abs(np.diff(blurred, axis=1)).mean() < 0.6 * np.abs(np.diff(sharp, axis=1)).mean()
         assert blurred.mean() == pytest.approx(sharp.mean(), abs=2.0)
@@ -335,9 +333,7 @@ def test_libero_gray_table_changes_the_table_pixels_only(libero_env):
     clean = _reset(env, None)["agentview"].astype(int)
     size = env.config.image_size
     seg = env.sim.render(width=size, height=size, camera_name="agentview", segmentation=True)[::-1, ::-1]
-    table = (seg[..., 0] == int(mujoco.mjtObj.mjOBJ_GEOM)) & np.isin(
-        seg[..., 1], table_geoms(env.sim.model._model)
-    )
+    table = (seg[..., 0] == int(mujoco.mjtObj.mjOBJ_GEOM)) & np.isin(seg[..., 1], table_geoms(env.sim.model._model))
     assert 0.2 < table.mean() < 0.9  # the table fills a good part of the view
     gray = _reset(env, GrayTable())["agentview"].astype(int)
     diff = np.abs(gray - clean).mean(axis=-1)

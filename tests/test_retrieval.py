@@ -71,9 +71,7 @@ def tasks(draw, max_demos=4, max_len=25, quantised=False):
         j = int(rng.integers(len(src)))
         window = pad_window(src[: j + 1], w)
     else:
-        window = (
-            rng.integers(-2, 3, (w, dim)).astype(np.float64) if quantised else rng.standard_normal((w, dim))
-        )
+        window = rng.integers(-2, 3, (w, dim)).astype(np.float64) if quantised else rng.standard_normal((w, dim))
     stage = draw(st.integers(-2, 7))
     return demos, labels, window, stage
 

@@ -375,9 +375,7 @@ def test_segment_task_pick_place():
     seg = segment_task(demos, 0.02)
     assert seg.num_stages == len(seg.keyposes) >= 5
     assert len(seg.labels) == len(demos)
-    np.testing.assert_array_equal(
-        seg.labels[seg.reference], stage_labels(len(demos[seg.reference]), seg.keyposes)
-    )
+    np.testing.assert_array_equal(seg.labels[seg.reference], stage_labels(len(demos[seg.reference]), seg.keyposes))
     assert set(seg.forced.tolist()) <= set(seg.keyposes.tolist()) and len(seg.forced) == 2
     for lab, d in zip(seg.labels, demos, strict=True):
         assert lab.shape == (len(d),) and np.all(np.diff(lab) >= 0)

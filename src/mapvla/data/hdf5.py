@@ -295,9 +295,7 @@ def convert_libero_hdf5(
 def main(argv: list[str] | None = None) -> None:
     import argparse
 
-    p = argparse.ArgumentParser(
-        description="Convert LIBERO HDF5 demo files into a mapvla LeRobot v3.0 dataset."
-    )
+    p = argparse.ArgumentParser(description="Convert LIBERO HDF5 demo files into a mapvla LeRobot v3.0 dataset.")
     p.add_argument("files", nargs="+")
     p.add_argument("--out", required=True)
     p.add_argument("--suite", default=None)

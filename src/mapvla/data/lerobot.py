@@ -208,9 +208,7 @@ def encode_video(
 
     frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8 or len(frames) == 0:
-        raise DatasetError(
-            f"{path}: frames must be non-empty (T, H, W, 3) uint8, got {frames.shape} {frames.dtype}"
-        )
+        raise DatasetError(f"{path}: frames must be non-empty (T, H, W, 3) uint8, got {frames.shape} {frames.dtype}")
     t, h, w, _ = frames.shape
     if config.pix_fmt in ("yuv420p", "yuvj420p") and (h % 2 or w % 2):
         raise DatasetError(f"{path}: {config.pix_fmt} needs even image sides, got {h}x{w}")
@@ -467,9 +465,7 @@ class DatasetWriter:
         if self._cameras is not None:
             unknown = [c for c in self._cameras if c not in keys.camera_keys]
             if unknown:
-                raise DatasetError(
-                    f"{self.root}: camera(s) {unknown} have no key in the key map {keys.camera_keys}"
-                )
+                raise DatasetError(f"{self.root}: camera(s) {unknown} have no key in the key map {keys.camera_keys}")
         self._prepare_root(overwrite)
         self._tmp = Path(tempfile.mkdtemp(prefix=".writing-", dir=self.root))
         self._tasks: dict[str, int] = {}
@@ -662,8 +658,7 @@ class DatasetWriter:
                 raise DatasetError(f"{where}: video file {src} for camera {cam!r} does not exist")
             if self._camera_shape(ep, videos, cam) != shape:
                 raise DatasetError(
-                    f"{where}: {src} is {self._camera_shape(ep, videos, cam)}, "
-                    f"the dataset's {cam!r} is {shape}"
+                    f"{where}: {src} is {self._camera_shape(ep, videos, cam)}, the dataset's {cam!r} is {shape}"
                 )
             return src, False
         if ep.images is None or cam not in ep.images:
@@ -740,9 +735,7 @@ class DatasetWriter:
             raise DatasetError(f"{self.root}: no episodes were added")
         for cam, sink in self._sinks.items():
             info = dict(sink.info or {})
-            info.update(
-                {"video.g": self.video.gop, "video.crf": self.video.crf, "video.preset": self.video.preset}
-            )
+            info.update({"video.g": self.video.gop, "video.crf": self.video.crf, "video.preset": self.video.preset})
             self._features[self.keys.camera_keys[cam]]["info"] = info
         self._write_episodes_table()
         self._write_tasks()
@@ -750,9 +743,7 @@ class DatasetWriter:
         for name, parts in self._columns.items():
             stats[name] = _numeric_stats(np.concatenate(parts))
         for cam, parts in self._pixels.items():
-            stats[self.keys.camera_keys[cam]] = _image_stats(
-                np.concatenate(parts), self._frames, quantiles=True
-            )
+            stats[self.keys.camera_keys[cam]] = _image_stats(np.concatenate(parts), self._frames, quantiles=True)
         _write_json(self.root / STATS_PATH, _jsonable(stats))
         psnr_summary = {c: _psnr_summary(v) for c, v in self._psnr.items()}
         mapvla_info = {
@@ -1148,11 +1139,7 @@ class DemoDataset:
         if key not in table.column_names:
             raise DatasetError(f"{where}: column {key!r} is missing from the data file")
         col = table.column(key).combine_chunks()
-        if (
-            pa.types.is_fixed_size_list(col.type)
-            or pa.types.is_list(col.type)
-            or pa.types.is_large_list(col.type)
-        ):
+        if pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type) or pa.types.is_large_list(col.type):
             values = col.flatten().to_numpy(zero_copy_only=False)
             n = len(col)
             if n and values.size % n:
@@ -1162,9 +1149,7 @@ class DemoDataset:
             arr = col.to_numpy(zero_copy_only=False)
         arr = np.asarray(arr, dtype=dtype)
         if dim is not None and (arr.ndim != 2 or arr.shape[1] != dim):
-            raise DatasetError(
-                f"{where}: column {key!r} has per-frame shape {arr.shape[1:]}, expected ({dim},)"
-            )
+            raise DatasetError(f"{where}: column {key!r} has per-frame shape {arr.shape[1:]}, expected ({dim},)")
         return arr
 
     def _camera_key(self, camera: str) -> str:
@@ -1174,8 +1159,7 @@ class DemoDataset:
         if camera in cams.values():
             return camera
         raise DatasetError(
-            f"{self.root}: unknown camera {camera!r}; this dataset has {sorted(cams)} "
-            f"({sorted(cams.values())})"
+            f"{self.root}: unknown camera {camera!r}; this dataset has {sorted(cams)} ({sorted(cams.values())})"
         )
 
     def _camera_name(self, camera: str) -> str:
@@ -1201,9 +1185,7 @@ class DemoDataset:
         opt = {}
         for role, dim in (("eef_pos", 3), ("eef_quat", 4), ("gripper_qpos", 2)):
             key = getattr(k, role)
-            opt[role] = (
-                self._array(table, key, dim, where) if key is not None and key in table.column_names else None
-            )
+            opt[role] = self._array(table, key, dim, where) if key is not None and key in table.column_names else None
         stages = None
         if k.stage is not None and k.stage in table.column_names:
             stages = self._array(table, k.stage, None, where, dtype=np.int64)
@@ -1266,9 +1248,7 @@ class DemoDataset:
         length = int(r["length"])
         size = _size_tuple(image_size)
         if self.features[key]["dtype"] == "image":
-            frames = (
-                np.stack([_decode_png(v, size) for v in table.column(key).to_pylist()]) if length else None
-            )
+            frames = np.stack([_decode_png(v, size) for v in table.column(key).to_pylist()]) if length else None
         else:
             path, start, end = self._video_file(r, key, where)
             frames = [img for _, img in _iter_timed_frames(path, start, end, self.fps, size)]
@@ -1323,9 +1303,7 @@ class DemoDataset:
         rows = [self._row(i) for i in ids]
         metas = [self._make_meta(r) for r in rows]
         cams = (
-            []
-            if not images
-            else (list(self.cameras) if cameras is None else [self._camera_name(c) for c in cameras])
+            [] if not images else (list(self.cameras) if cameras is None else [self._camera_name(c) for c in cameras])
         )
         lengths = np.array([m.length for m in metas], dtype=np.int64)
         n = int(lengths.sum())
@@ -1360,11 +1338,7 @@ class DemoDataset:
             actions[s:e] = self._array(table, self.keys.action, ACTION_DIM, where)
             if self.keys.stage is not None and self.keys.stage in table.column_names:
                 stages[s:e] = self._array(table, self.keys.stage, None, where, dtype=np.int64)
-            ti = (
-                int(table.column("task_index")[0].as_py())
-                if "task_index" in table.column_names
-                else m.task_index
-            )
+            ti = int(table.column("task_index")[0].as_py()) if "task_index" in table.column_names else m.task_index
             task[s:e] = task_pos.setdefault(ti, len(task_pos))
             for cam in cams:
                 frames = self._decode_episode(r, cam, table, where)
@@ -1377,9 +1351,7 @@ class DemoDataset:
             states=states,
             actions=actions,
             episode=np.repeat(np.arange(len(ids), dtype=np.int64), lengths),
-            frame=np.concatenate([np.arange(x, dtype=np.int64) for x in lengths])
-            if n
-            else np.zeros(0, np.int64),
+            frame=np.concatenate([np.arange(x, dtype=np.int64) for x in lengths]) if n else np.zeros(0, np.int64),
             task=task,
             instructions=[self.tasks.get(ti, "") for ti, _ in sorted(task_pos.items(), key=lambda kv: kv[1])],
             episode_ids=ids,

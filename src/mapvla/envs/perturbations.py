@@ -85,9 +85,7 @@ class NoPerturbation(Perturbation):
 # --------------------------------------------------------------------------------------- image helpers
 def _check_image(camera: str, img: np.ndarray) -> None:
     if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-        raise ValueError(
-            f"camera {camera!r}: expected an HxWx3 uint8 image, got shape {img.shape} {img.dtype}"
-        )
+        raise ValueError(f"camera {camera!r}: expected an HxWx3 uint8 image, got shape {img.shape} {img.dtype}")
 
 
 def _scaled(length_px: float, width: int) -> float:
@@ -173,14 +171,10 @@ class Smudge(Perturbation):
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.strength <= 1.0:
-            raise ValueError(
-                f"Smudge.strength is the blotch opacity and must lie in [0, 1], got {self.strength}"
-            )
+            raise ValueError(f"Smudge.strength is the blotch opacity and must lie in [0, 1], got {self.strength}")
         lo, hi = self.num_blotches
         if not 0 <= lo <= hi:
-            raise ValueError(
-                f"Smudge.num_blotches must be a range (lo <= hi, lo >= 0), got {self.num_blotches}"
-            )
+            raise ValueError(f"Smudge.num_blotches must be a range (lo <= hi, lo >= 0), got {self.num_blotches}")
         if not 0 < self.radius[0] <= self.radius[1]:
             raise ValueError(f"Smudge.radius must be a range of positive fractions, got {self.radius}")
         if not 0 < self.softness <= 1 or not 0 <= self.haze <= 1 or self.blur < 0:
@@ -244,8 +238,7 @@ class Smudge(Perturbation):
             t = np.clip((1 - d) / self.softness, 0, 1)
             profile = t * t * (3 - 2 * t)  # smoothstep: soft edge
             waves = sum(
-                np.cos(2 * np.pi * (f[0] * x + f[1] * y) + p)
-                for f, p in zip(b["freq"], b["wave_phase"], strict=True)
+                np.cos(2 * np.pi * (f[0] * x + f[1] * y) + p) for f, p in zip(b["freq"], b["wave_phase"], strict=True)
             )
             mottle = 0.8 + 0.2 * (waves / 3)
             a = np.clip(self.strength * b["opacity"] * profile * mottle, 0, 1)
@@ -291,9 +284,7 @@ class Defocus(Perturbation):
 
     def __post_init__(self) -> None:
         if self.strength < 0:
-            raise ValueError(
-                f"Defocus.strength is a blur radius in pixels and must be >= 0, got {self.strength}"
-            )
+            raise ValueError(f"Defocus.strength is a blur radius in pixels and must be >= 0, got {self.strength}")
         if self.kernel not in ("disk", "gaussian"):
             raise ValueError(f"Defocus.kernel must be 'disk' or 'gaussian', got {self.kernel!r}")
 
@@ -322,9 +313,7 @@ class Defocus(Perturbation):
 def _sim_of(env: Any, who: str):
     sim = getattr(env, "sim", None)
     if sim is None:
-        raise PerturbationError(
-            f"{who} changes the MuJoCo scene and needs an environment with a simulator (env.sim)"
-        )
+        raise PerturbationError(f"{who} changes the MuJoCo scene and needs an environment with a simulator (env.sim)")
     return sim
 
 

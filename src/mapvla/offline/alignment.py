@@ -160,14 +160,10 @@ def align_labels(demo_states, ref_states, ref_labels, band: int | None = None) -
     demo = check_trajectory(demo_states, "align_labels: demo_states")
     ref = check_trajectory(ref_states, "align_labels: ref_states")
     if demo.shape[1] != ref.shape[1]:
-        raise ValueError(
-            f"align_labels: demo_states has {demo.shape[1]} columns but ref_states has {ref.shape[1]}"
-        )
+        raise ValueError(f"align_labels: demo_states has {demo.shape[1]} columns but ref_states has {ref.shape[1]}")
     lab = check_index_array(ref_labels, "align_labels: ref_labels")
     if len(lab) != len(ref):
-        raise ValueError(
-            f"align_labels: ref_labels has {len(lab)} entries but ref_states has {len(ref)} steps"
-        )
+        raise ValueError(f"align_labels: ref_labels has {len(lab)} entries but ref_states has {len(ref)} steps")
     if len(lab) > 1 and np.any(np.diff(lab) < 0):
         raise ValueError("align_labels: ref_labels must be non-decreasing")
     _, path = dtw(demo, ref, band=band)
@@ -180,9 +176,7 @@ def align_labels(demo_states, ref_states, ref_labels, band: int | None = None) -
     return lab[(j_first + j_last) // 2].copy()
 
 
-def select_reference(
-    demos_states: Sequence[np.ndarray], rule: str = "medoid", band: int | None = None
-) -> int:
+def select_reference(demos_states: Sequence[np.ndarray], rule: str = "medoid", band: int | None = None) -> int:
     """Index of the reference demonstration of a task.
 
     - ``"medoid"`` (default): the demonstration with the smallest sum of DTW costs (as :func:`dtw_cost`,

@@ -135,9 +135,7 @@ class StateFeatures:
             object.__setattr__(self, "scales", scales)
 
     @classmethod
-    def from_groups(
-        cls, position: float = 1.0, orientation: float = 0.0, gripper: float = 0.0
-    ) -> StateFeatures:
+    def from_groups(cls, position: float = 1.0, orientation: float = 0.0, gripper: float = 0.0) -> StateFeatures:
         """Features of the 8-D state (pos 0:3, axis-angle 3:6, gripper qpos 6:8): each group's scale, 0 to
         leave the group out."""
         cols: list[int] = []
@@ -171,8 +169,7 @@ class StateFeatures:
             return np.ascontiguousarray(arr)
         if max(self.columns) >= arr.shape[1]:
             raise ValueError(
-                f"{where}: features use column {max(self.columns)} but the states have only "
-                f"{arr.shape[1]} columns"
+                f"{where}: features use column {max(self.columns)} but the states have only {arr.shape[1]} columns"
             )
         out = arr[:, list(self.columns)]
         if self.scales is not None:
@@ -478,14 +475,11 @@ def segment_task(
         if gripper is not None:
             gripper = list(gripper)
             if len(gripper) != len(demos):
-                raise ValueError(
-                    f"segment_task: gripper has {len(gripper)} entries for {len(demos)} demonstrations"
-                )
+                raise ValueError(f"segment_task: gripper has {len(gripper)} entries for {len(demos)} demonstrations")
             g = gripper_signal(gripper[ref])
             if len(g) != len(demos[ref]):
                 raise ValueError(
-                    f"segment_task: gripper[{ref}] has {len(g)} steps but demos_states[{ref}] has "
-                    f"{len(demos[ref])}"
+                    f"segment_task: gripper[{ref}] has {len(g)} steps but demos_states[{ref}] has {len(demos[ref])}"
                 )
         else:
             if demos[ref].shape[1] < 8:
@@ -611,9 +605,7 @@ def stage_agreement(true_stages, labels, *, reference: int | None = None) -> Sta
         raise ValueError(f"stage_agreement: {len(true)} annotated demonstrations but {len(lab)} labelled")
     for i, (t, s) in enumerate(zip(true, lab, strict=True)):
         if len(t) != len(s):
-            raise ValueError(
-                f"stage_agreement: demonstration {i} has {len(t)} annotations but {len(s)} labels"
-            )
+            raise ValueError(f"stage_agreement: demonstration {i} has {len(t)} annotations but {len(s)} labels")
     mapping = _majority_map(lab, true)
     if reference is not None:
         if not 0 <= int(reference) < len(lab):
@@ -665,9 +657,7 @@ def evaluate_segmentation_settings(
     demos = check_demos(demos_states, "evaluate_segmentation_settings: demos_states")
     true = _as_label_list(list(true_stages), "evaluate_segmentation_settings: true_stages")
     if len(true) != len(demos):
-        raise ValueError(
-            f"evaluate_segmentation_settings: {len(true)} annotated demonstrations for {len(demos)} demos"
-        )
+        raise ValueError(f"evaluate_segmentation_settings: {len(true)} annotated demonstrations for {len(demos)} demos")
     rows = []
     for eps in epsilons:
         for fg in force_gripper:

@@ -21,9 +21,7 @@ import numpy as np
 def _as_chunks(x, name: str) -> np.ndarray:
     arr = np.asarray(x, dtype=np.float64)
     if arr.ndim not in (2, 3):
-        raise ValueError(
-            f"ensemble: {name} must be an (H, A) chunk or a (B, H, A) batch, got shape {arr.shape}"
-        )
+        raise ValueError(f"ensemble: {name} must be an (H, A) chunk or a (B, H, A) batch, got shape {arr.shape}")
     if 0 in arr.shape:
         raise ValueError(f"ensemble: {name} is empty (shape {arr.shape})")
     if not np.all(np.isfinite(arr)):
@@ -81,8 +79,7 @@ def ensemble(a_mem, a_base, a_ref, temperature: float = 1.0) -> tuple[np.ndarray
         raise ValueError(f"ensemble: a_mem has shape {m.shape} but a_base has shape {b.shape}")
     if r.shape != m.shape and not (m.ndim == 3 and r.shape == m.shape[1:]):
         raise ValueError(
-            f"ensemble: a_ref has shape {r.shape}, expected {m.shape}"
-            + (f" or {m.shape[1:]}" if m.ndim == 3 else "")
+            f"ensemble: a_ref has shape {r.shape}, expected {m.shape}" + (f" or {m.shape[1:]}" if m.ndim == 3 else "")
         )
     if isinstance(temperature, bool) or not isinstance(temperature, numbers.Real):
         raise ValueError(f"ensemble: temperature must be a real number, got {temperature!r}")

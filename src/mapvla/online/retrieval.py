@@ -81,9 +81,7 @@ def _check_task(demo_states, demo_labels, where: str, dim: int | None = None):
         for i, d in enumerate(demo_states):
             shape = np.shape(d)
             if len(shape) == 2 and shape[1] != dim:
-                raise ValueError(
-                    f"{where}: demo_states[{i}] has {shape[1]} state columns but the window has {dim}"
-                )
+                raise ValueError(f"{where}: demo_states[{i}] has {shape[1]} state columns but the window has {dim}")
     demos = check_demos(demo_states, f"{where}: demo_states")
     if isinstance(demo_labels, np.ndarray) and demo_labels.ndim == 1 and len(demos) == 1:
         demo_labels = [demo_labels]
@@ -94,9 +92,7 @@ def _check_task(demo_states, demo_labels, where: str, dim: int | None = None):
     for i, (lab, d) in enumerate(zip(labels, demos, strict=True)):
         arr = check_index_array(lab, f"{where}: demo_labels[{i}]")
         if len(arr) != len(d):
-            raise ValueError(
-                f"{where}: demo_labels[{i}] has {len(arr)} labels but demo_states[{i}] has {len(d)} steps"
-            )
+            raise ValueError(f"{where}: demo_labels[{i}] has {len(arr)} labels but demo_states[{i}] has {len(d)} steps")
         out.append(arr)
     return demos, out
 
@@ -288,9 +284,7 @@ class Retriever:
         win = np.asarray(window, dtype=np.float64)
         w = self.window
         if win.shape != (w, self.state_dim):
-            raise ValueError(
-                f"Retriever.query: window must be ({w}, {self.state_dim}) (W, state dim), got {win.shape}"
-            )
+            raise ValueError(f"Retriever.query: window must be ({w}, {self.state_dim}) (W, state dim), got {win.shape}")
         if not np.isfinite(win).all():
             raise ValueError("Retriever.query: window: non-finite value (NaN or inf)")
         stage = _check_stage(current_stage, "Retriever.query")
@@ -396,10 +390,7 @@ def stage_retrieval_accuracy(
     truth = None
     lut = None
     if true_stages is not None:
-        truth = [
-            check_index_array(t, f"stage_retrieval_accuracy: true_stages[{i}]")
-            for i, t in enumerate(true_stages)
-        ]
+        truth = [check_index_array(t, f"stage_retrieval_accuracy: true_stages[{i}]") for i, t in enumerate(true_stages)]
         if len(truth) != len(demos):
             raise ValueError(
                 f"stage_retrieval_accuracy: {len(truth)} annotation arrays for {len(demos)} demonstrations"
@@ -407,8 +398,7 @@ def stage_retrieval_accuracy(
         for i, (t, d) in enumerate(zip(truth, demos, strict=True)):
             if len(t) != len(d):
                 raise ValueError(
-                    f"stage_retrieval_accuracy: true_stages[{i}] has {len(t)} entries but demo {i} "
-                    f"has {len(d)}"
+                    f"stage_retrieval_accuracy: true_stages[{i}] has {len(t)} entries but demo {i} has {len(d)}"
                 )
         src = range(len(demos)) if reference is None else [int(reference)]
         lab_src = np.concatenate([labels[i] for i in src])
