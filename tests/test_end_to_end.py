@@ -112,3 +112,21 @@ def test_evaluate_resume_and_report_in_libero(pipeline, tmp_path):
     assert len(again) == 2 and len(read_episodes(tmp_path / "eval" / "episodes.jsonl")) == 2
     data = write_report(tmp_path / "report", {"main": tmp_path / "eval"}, "pytest")
     assert "main" in data["sections"] and (tmp_path / "report" / "report.md").exists()
+
+
+def test_library_diagnostics_reach_the_report(pipeline, tmp_path):
+    from mapvla.experiments.diagnostics import diagnostics_markdown, library_diagnostics
+    from mapvla.experiments.report import write_report
+
+    root = pipeline[0]
+    diag = library_diagnostics(root / "memory")
+    key = next(iter(diag["segmentation"]))
+    seg, ret = diag["segmentation"][key], diag["retrieval"][key]
+    assert seg["num_stages"] >= 2 and 0 <= seg["accuracy"] <= 1
+    assert 0 <= ret["aligned"] <= ret["aligned_within_one"] <= 1
+    md = diagnostics_markdown(diag)
+    assert md.count("\n|") == 3  # header, rule, one task
+    data = write_report(tmp_path / "r", {}, "pytest", extra={"diagnostics": diag, "diagnostics_markdown": md})
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert "## 7. Diagnostics" in text and f"| {key} | {seg['num_stages']} |" in text
+    assert data["diagnostics"]["segmentation"][key]["num_stages"] == seg["num_stages"]

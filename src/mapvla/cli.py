@@ -100,7 +100,13 @@ def cmd_report(a: argparse.Namespace) -> None:
     from mapvla.experiments.report import write_report
 
     sections = {k: getattr(a, k) for k in ("main", "perturbations", "fewshot") if getattr(a, k)}
-    write_report(a.out, sections, " ".join(["mapvla"] + sys.argv[1:]))
+    extra = {}
+    if a.library:
+        from mapvla.experiments.diagnostics import diagnostics_markdown, library_diagnostics
+
+        diag = library_diagnostics(a.library)
+        extra = {"diagnostics": diag, "diagnostics_markdown": diagnostics_markdown(diag)}
+    write_report(a.out, sections, " ".join(["mapvla"] + sys.argv[1:]), extra=extra)
     print(f"report: {Path(a.out) / 'report.md'}")
 
 
@@ -113,11 +119,9 @@ def cmd_run(a: argparse.Namespace) -> None:
 
 
 def cmd_diagnose(a: argparse.Namespace) -> None:
-    from mapvla.experiments.diagnostics import retrieval_accuracy, segmentation_agreement
-    from mapvla.offline.library import MemoryLibrary
+    from mapvla.experiments.diagnostics import library_diagnostics
 
-    lib = MemoryLibrary.load(a.library)
-    out = {"segmentation": segmentation_agreement(lib), "retrieval": retrieval_accuracy(lib)}
+    out = library_diagnostics(a.library)
     print(json.dumps(out, indent=2))
     if a.out:
         Path(a.out).write_text(json.dumps(out, indent=2), encoding="utf-8")
@@ -182,6 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--main")
     s.add_argument("--perturbations")
     s.add_argument("--fewshot")
+    s.add_argument("--library", help="memory library: adds its segmentation and retrieval diagnostics")
     s.add_argument("--out", required=True)
     s.set_defaults(func=cmd_report)
 

@@ -115,3 +115,34 @@ def record_videos(policy_ck, library_dir, protocol, out_dir, count: int = 2, max
         finally:
             env.close()
     return made
+
+
+def library_diagnostics(library_dir) -> dict:
+    """Segmentation agreement and leave-one-demo-out stage-retrieval accuracy of a library (JSON-able)."""
+    lib = MemoryLibrary.load(library_dir)
+    return {"segmentation": segmentation_agreement(lib), "retrieval": retrieval_accuracy(lib)}
+
+
+def diagnostics_markdown(diag: dict) -> str:
+    """The tables of :func:`library_diagnostics` for the report."""
+
+    def f(x) -> str:
+        return "-" if x is None else f"{x:.3f}"
+
+    rows = [
+        "Stage labels against the experts' own sub-goal annotations, and online retrieval replayed on each "
+        "demonstration with the others as memory (leave one demo out):",
+        "",
+        "| task | stages | expert sub-goals | stage accuracy (mapped) | ARI | boundary error (frames) "
+        "| retrieval = aligned stage | within one | expert stage at retrieved frame |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    seg, ret = diag.get("segmentation", {}), diag.get("retrieval", {})
+    for key in sorted(set(seg) | set(ret), key=str):
+        s, r = seg.get(key, {}), ret.get(key, {})
+        rows.append(
+            f"| {key} | {s.get('num_stages', '-')} | {s.get('expert_stages', '-')} | {f(s.get('accuracy'))} "
+            f"| {f(s.get('ari'))} | {f(s.get('boundary_error_frames'))} | {f(r.get('aligned'))} "
+            f"| {f(r.get('aligned_within_one'))} | {f(r.get('expert'))} |"
+        )
+    return "\n".join(rows)

@@ -3,8 +3,8 @@
 Each step reuses what already exists in the work folder (or what the config points at: an existing
 dataset, base checkpoint or memory library) and resumes what was interrupted. Presets:
 
-- ``demo``: the committed base policy and memory library, a few libero_10 tasks, base vs MAP-VLA, a small
-  report (about 20 minutes on 2 cores, most of it simulation);
+- ``demo``: the committed base policy and memory library (libero_10 tasks 5 and 6), base vs MAP-VLA, 5 trials
+  per task, a small report (about 10 minutes on 2 cores, most of it simulation);
 - ``default``: the experiments of the paper at the size this machine affords (the protocol is printed in
   every table of the report);
 - ``full``: the paper's protocol (3 seeds x 50 trials per task) for every experiment.
@@ -67,12 +67,12 @@ PRESETS: dict[str, RunConfig] = {
     ),
     "demo": RunConfig(
         workdir="runs/demo",
-        tasks=(0, 5, 6),
+        tasks=(5, 6),
         policy_checkpoint=str(COMMITTED_POLICY),
         library=str(COMMITTED_LIBRARY),
         experiments=("main",),
         main_modes=("base", "mapvla"),
-        main=Protocol(tasks=(0, 5, 6), trials=5, seeds=(7,)),
+        main=Protocol(tasks=(5, 6), trials=5, seeds=(7,)),
         videos=1,
     ),
 }
@@ -226,6 +226,11 @@ def run(cfg: RunConfig, command: str | None = None) -> dict:
         sections["perturbations"] = work / "eval" / "perturbations"
     report_dir = Path(cfg.report) if cfg.report else work / "report"
     extra = {"wall_seconds": round(time.time() - t0, 1), "run_config": dataclasses.asdict(cfg)}
+    if "main" in cfg.experiments:
+        from mapvla.experiments.diagnostics import diagnostics_markdown, library_diagnostics
+
+        extra["diagnostics"] = library_diagnostics(library)
+        extra["diagnostics_markdown"] = diagnostics_markdown(extra["diagnostics"])
     if cfg.videos and "main" in cfg.experiments:
         from mapvla.experiments.diagnostics import record_videos
 
