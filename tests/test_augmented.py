@@ -105,3 +105,29 @@ def test_mode_errors(setup):
     agent = MemoryAugmentedPolicy(policy, lib, AugmentConfig(mode="task"))
     with pytest.raises(ValueError, match="needs the task"):
         agent.reset(None)
+
+
+@pytest.mark.parametrize("mode", ["universal", "task", "stage", "mapvla"])
+def test_prompt_of_the_reset_task_is_used_when_task_ids_do_not_start_at_zero(trained_tiny, tmp_path, mode):
+    """Regression: the wrapper once looked the prompt up by the task's position in the library, which a task
+    with benchmark id equal to that position shadowed (a library of tasks 5 and 6 failed on task 0)."""
+    import dataclasses
+
+    policy = trained_tiny.policy
+    eps = [dataclasses.replace(e, task_id=e.task_id + 5) for e in synthetic_episodes(n_episodes=6)]
+    cfg = MemoryConfig(epsilon=0.05, window=4, tune=TuneConfig(steps=5, batch_size=8, warmup_steps=1))
+    lib = build_memory(policy, eps, tmp_path / "lib", cfg, progress=False)
+    assert [t.task_id for t in lib.tasks] == [5, 6]
+    for g in lib.prompts:  # make every prompt distinct and large, so using the wrong one changes the chunk
+        lib.prompts[g] = torch.randn_like(lib.prompts[g]) * 3.0
+    ep = next(e for e in eps if e.task_id == 6)
+    agent = MemoryAugmentedPolicy(policy, lib, AugmentConfig(mode=mode))
+    agent.reset(6, seed=1)
+    chunk = agent.act(obs_of(ep, 0))
+    by_key = MemoryAugmentedPolicy(policy, lib, AugmentConfig(mode=mode))
+    by_key.reset(lib.tasks[1].key, seed=1)
+    np.testing.assert_array_equal(chunk, by_key.act(obs_of(ep, 0)))
+    other = MemoryAugmentedPolicy(policy, lib, AugmentConfig(mode=mode))
+    other.reset(5, seed=1)
+    if mode != "universal":
+        assert not np.array_equal(chunk, other.act(obs_of(ep, 0)))

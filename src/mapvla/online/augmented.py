@@ -126,10 +126,11 @@ class MemoryAugmentedPolicy:
         if mode == "base":
             chunk = pol.sample_actions(base, inp, noise, steps)[0]
         elif mode in ("universal", "task", "stage"):
-            v = self.library.prompt(mode, self.task_pos, self.stage if mode == "stage" else 0).to(pol.device)
+            key = self.library.tasks[self.task_pos].key
+            v = self.library.prompt(mode, key, self.stage if mode == "stage" else 0).to(pol.device)
             chunk = pol.sample_actions(base.add(v), inp, noise, steps)[0]
         else:
-            v = self.library.prompt("stage", self.task_pos, self.stage).to(pol.device)
+            v = self.library.prompt("stage", self.library.tasks[self.task_pos].key, self.stage).to(pol.device)
             both = PrefixEmbedding(
                 torch.cat([base.tokens, base.tokens + v.to(base.tokens.dtype)]),
                 torch.cat([base.mask, base.mask]),
