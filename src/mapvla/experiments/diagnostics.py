@@ -67,7 +67,8 @@ def _overlay(img: np.ndarray, lines: list[str], scale: int = 3) -> np.ndarray:
 
 
 def record_videos(policy_ck, library_dir, protocol, out_dir, count: int = 2, max_trials: int = 6) -> list[dict]:
-    """Record MAP-VLA rollouts until a success and a failure are found (``count`` videos at most)."""
+    """Record MAP-VLA rollouts: with ``count`` 2, until a success and a failure are found (``max_trials`` per
+    task at most); with ``count`` 1, the first episode."""
     from mapvla.data.lerobot import encode_video
     from mapvla.envs.libero.env import LiberoConfig, LiberoEnv
     from mapvla.eval.rollout import run_episode
@@ -79,7 +80,8 @@ def record_videos(policy_ck, library_dir, protocol, out_dir, count: int = 2, max
     policy = load_policy(policy_ck, device="cpu")
     library = MemoryLibrary.load(library_dir, fingerprint=policy.fingerprint())
     agent = MemoryAugmentedPolicy(policy, library, AugmentConfig(mode="mapvla"))
-    wanted = {True: count >= 1, False: count >= 2}
+    # two videos: a success and a failure; one video: the first episode, whatever its outcome
+    wanted = {True: count >= 1, False: count >= 2 or count == 1}
     made = []
     for task in protocol.tasks:
         if not any(wanted.values()):
@@ -100,6 +102,8 @@ def record_videos(policy_ck, library_dir, protocol, out_dir, count: int = 2, max
                 if not wanted.get(res.success):
                     continue
                 wanted[res.success] = False
+                if count == 1:
+                    wanted = {True: False, False: False}
                 rendered = []
                 for step, (imgs, info) in enumerate(frames):
                     tile = np.concatenate([imgs["agentview"], imgs["wrist"]], axis=1)

@@ -189,8 +189,9 @@ def run(cfg: RunConfig, command: str | None = None) -> dict:
     sections: dict[str, Path] = {}
     if "main" in cfg.experiments:
         variants = [Variant(m, str(policy_ck), m, None if m == "base" else str(library)) for m in cfg.main_modes]
-        log(f"evaluating {[v.name for v in variants]}: {cfg.main.describe()}")
-        evaluate(variants, _with_tasks(cfg.main, cfg.tasks), work / "eval" / "main", workers=cfg.workers)
+        main_protocol = _with_tasks(cfg.main, cfg.tasks)
+        log(f"evaluating {[v.name for v in variants]}: {main_protocol.describe()}")
+        evaluate(variants, main_protocol, work / "eval" / "main", workers=cfg.workers)
         sections["main"] = work / "eval" / "main"
     if "fewshot" in cfg.experiments:
         variants = []
@@ -201,7 +202,7 @@ def run(cfg: RunConfig, command: str | None = None) -> dict:
                 Variant(f"base@{n}shot", str(ck), "base"),
                 Variant(f"mapvla@{n}shot", str(ck), "mapvla", str(lib)),
             ]
-        log(f"evaluating few-shot variants: {cfg.fewshot_protocol.describe()}")
+        log(f"evaluating few-shot variants: {_with_tasks(cfg.fewshot_protocol, cfg.tasks).describe()}")
         evaluate(
             variants,
             _with_tasks(cfg.fewshot_protocol, cfg.tasks),
@@ -216,7 +217,7 @@ def run(cfg: RunConfig, command: str | None = None) -> dict:
                 Variant(f"base@{p}", str(policy_ck), "base", perturbation=p),
                 Variant(f"mapvla@{p}", str(policy_ck), "mapvla", str(library), perturbation=p),
             ]
-        log(f"evaluating perturbations: {cfg.perturbation_protocol.describe()}")
+        log(f"evaluating perturbations: {_with_tasks(cfg.perturbation_protocol, cfg.tasks).describe()}")
         evaluate(
             variants,
             _with_tasks(cfg.perturbation_protocol, cfg.tasks),
@@ -234,7 +235,9 @@ def run(cfg: RunConfig, command: str | None = None) -> dict:
     if cfg.videos and "main" in cfg.experiments:
         from mapvla.experiments.diagnostics import record_videos
 
-        extra["videos"] = record_videos(policy_ck, library, cfg.main, report_dir, count=cfg.videos)
+        extra["videos"] = record_videos(
+            policy_ck, library, _with_tasks(cfg.main, cfg.tasks), report_dir, count=cfg.videos
+        )
     data = write_report(report_dir, sections, command, extra=_jsonable(extra))
     log(f"report: {report_dir / 'report.md'}")
     return data
