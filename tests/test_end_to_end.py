@@ -130,3 +130,12 @@ def test_library_diagnostics_reach_the_report(pipeline, tmp_path):
     text = (tmp_path / "r" / "report.md").read_text()
     assert "## 7. Diagnostics" in text and f"| {key} | {seg['num_stages']} |" in text
     assert data["diagnostics"]["segmentation"][key]["num_stages"] == seg["num_stages"]
+
+
+def test_report_links_rollout_videos(tmp_path):
+    from mapvla.experiments.report import write_report
+
+    videos = [{"file": "rollout_task5_trial0_failure.mp4", "task": 5, "trial": 0, "success": False, "steps": 520}]
+    write_report(tmp_path, {}, "pytest", extra={"videos": videos})
+    text = (tmp_path / "report.md").read_text()
+    assert "[rollout_task5_trial0_failure.mp4](rollout_task5_trial0_failure.mp4): task 5, trial 0, failure" in text

@@ -387,6 +387,14 @@ def write_report(
 
     if extra.get("diagnostics_markdown"):
         blocks.setdefault(7, ["## 7. Diagnostics", ""]).extend([extra["diagnostics_markdown"], ""])
+    if extra.get("videos"):
+        lines = ["MAP-VLA rollout videos (current stage and alpha drawn on every frame):", ""]
+        for v in extra["videos"]:
+            outcome = "success" if v.get("success") else "failure"
+            lines.append(
+                f"- [{v['file']}]({v['file']}): task {v['task']}, trial {v['trial']}, {outcome}, {v['steps']} steps"
+            )
+        blocks.setdefault(7, ["## 7. Diagnostics", ""]).extend(lines + [""])
     for k in sorted(blocks):
         head += blocks[k]
     (out / "report.md").write_text("\n".join(head) + "\n", encoding="utf-8")
