@@ -285,18 +285,9 @@ class Pi0TinyPolicy(nn.Module):
         ``actions`` (B, H, A) in raw units; ``noise`` (B, H, A) in normalised units; ``time`` is tau (B,);
         ``action_mask`` (B, H) marks real (not padded) actions.
         """
-        a = self.action_norm.normalize(actions)
-        if noise.shape != a.shape:
-            raise ValueError(f"noise shape {tuple(noise.shape)} != actions shape {tuple(a.shape)}")
-        tau = time.view(-1, 1, 1).to(a.dtype)
-        x_tau = tau * a + (1.0 - tau) * noise
-        u = noise - a
-        pred = self.denoise(self.prefix_cache(prefix), prefix.mask, inp.state, x_tau, time)
-        err = (pred - u).pow(2).mean(-1)  # (B, H)
-        if action_mask is None:
-            return err.mean(-1)
-        m = action_mask.to(err.dtype)
-        return (err * m).sum(-1) / m.sum(-1).clamp_min(1.0)
+        if noise.shape != actions.shape:
+            raise ValueError(f"noise shape {tuple(noise.shape)} != actions shape {tuple(actions.shape)}")
+        return self.flow_matching_loss_multi(prefix, inp, actions, noise[None], time[None], action_mask)[0]
 
     def flow_matching_loss_multi(
         self,
@@ -319,7 +310,8 @@ class Pi0TinyPolicy(nn.Module):
         a = self.action_norm.normalize(actions).repeat(k, 1, 1)
         eps = noise.reshape(k * b, *noise.shape[2:])
         tau = time.reshape(k * b)
-        x_tau = tau.view(-1, 1, 1) * a + (1.0 - tau.view(-1, 1, 1)) * eps
+        t = tau.view(-1, 1, 1).to(a.dtype)
+        x_tau = t * a + (1.0 - t) * eps
         pred = self.denoise(cache, prefix.mask.repeat(k, 1), inp.state.repeat(k, 1), x_tau, tau)
         err = (pred - (eps - a)).pow(2).mean(-1)
         if action_mask is None:
