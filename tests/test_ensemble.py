@@ -33,8 +33,10 @@ def test_matches_direct_formula(t, temperature):
     a_mem, a_base, a_ref = t
     d_mem = float(((a_mem - a_ref) ** 2).sum())
     d_base = float(((a_base - a_ref) ** 2).sum())
-    e_mem, e_base = math.exp(-d_mem / temperature), math.exp(-d_base / temperature)
-    expected = e_mem / (e_mem + e_base)
+    # e_mem / (e_mem + e_base) with e = exp(-d / T), written as 1 / (1 + e_base / e_mem) so that the reference
+    # itself does not divide 0 by 0 when both exponentials underflow
+    x = (d_mem - d_base) / temperature
+    expected = 0.0 if x > 700 else 1.0 / (1.0 + math.exp(x))
     action, alpha = ensemble(a_mem, a_base, a_ref, temperature)
     assert isinstance(alpha, float)
     assert alpha == pytest.approx(expected, rel=1e-9, abs=1e-12)
@@ -52,7 +54,9 @@ def test_large_values_stay_finite(t):
     if d_base - d_mem > 40:
         assert alpha == 1.0
     elif d_mem - d_base > 40:
-        assert alpha == 0.0
+        # the mirror of the case above: alpha = sigmoid(-x) is tiny but not exactly 0 (exp(-49) ~ 5e-22 is a
+        # normal float), while 1 - alpha rounds to exactly 1
+        assert 1.0 - alpha == 1.0 and alpha <= math.exp(-40)
 
 
 def test_equal_distances_give_exactly_half():
