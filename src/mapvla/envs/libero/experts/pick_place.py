@@ -146,6 +146,12 @@ MUGS = {
 }
 
 
+#: Grasp depths below the top (book, task 5) and below the rim (white mug, task 6) that leave a cloned policy
+#: margin: a policy trained on grasps 1.6 cm deep closed about 1 cm too high and lost the object, so these
+#: experts grasp deeper than a bare expert would need to (docs/libero.md, "Grasp margin").
+MARGIN_DEPTH_BOOK = 0.035
+MARGIN_DEPTH_MUG = 0.03
+
 #: Top of a plate's flat centre above its body origin.
 PLATE_TOP = 0.006
 
@@ -185,10 +191,12 @@ class MugGrasp(PlannedGrasp):
         return cands
 
 
-def mug_on_plate(env, mug: str, label: str, plate: str, plate_label: str, rng, style: Style) -> list[Stage]:
-    """Grasp a mug by its rim and set it down centred on a plate (LIBERO's ``On`` wants the mug's body
-    origin within 3 cm of the plate's, the mug touching the plate)."""
-    g = MugGrasp(mug)
+def mug_on_plate(
+    env, mug: str, label: str, plate: str, plate_label: str, rng, style: Style, depth: float = 0.016
+) -> list[Stage]:
+    """Grasp a mug by its rim (``depth`` below it) and set it down centred on a plate (LIBERO's ``On`` wants
+    the mug's body origin within 3 cm of the plate's, the mug touching the plate)."""
+    g = MugGrasp(mug, depth=depth)
 
     def plate_centre(env):
         return body_pos(env, plate) + [0, 0, PLATE_TOP]
@@ -366,7 +374,8 @@ class MugOnPlatePuddingRight(ScriptedExpert):
             c = site_pos(env, "living_room_table_plate_right_region")
             return np.array([c[0], c[1] + 0.018, body_pos(env, "plate_1")[2] - 0.002 + half_h])
 
-        return mug_on_plate(env, "porcelain_mug_1", "white mug", "plate_1", "plate", rng, style) + [
+        mug = mug_on_plate(env, "porcelain_mug_1", "white mug", "plate_1", "plate", rng, style, depth=MARGIN_DEPTH_MUG)
+        return mug + [
             grasp_stage("grasp chocolate pudding", g.point, rng, style, yaw=g.yaw, lift=0.10, clear_of=obj),
             place_stage(
                 "put chocolate pudding right of plate",
@@ -406,7 +415,7 @@ class BookInCaddyBack(ScriptedExpert):
         style = Style.draw(rng)
         book = "black_book_1"
         half_h = box_half_height(env, book)
-        g = BoxGrasp(book, dz=half_h - 0.016 + rng.uniform(-0.003, 0.003))
+        g = BoxGrasp(book, dz=half_h - MARGIN_DEPTH_BOOK + rng.uniform(-0.003, 0.003))
         off = np.concatenate([rng.uniform(-0.003, 0.003, 2), [0.0]])
         clear = 0.015 + rng.uniform(0.0, 0.01)  # fingertips above the back wall when lowered
         lift = 0.2 + rng.uniform(0.0, 0.02)
