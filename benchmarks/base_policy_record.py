@@ -5,10 +5,12 @@ Gathers, for one trained checkpoint:
 - size and training (``checkpoint/config.json``: parameters, data, train config, command),
 - training speed and wall time (the run's ``log.jsonl``: samples/s per logged interval, first and last loss),
 - inference latency of one pass and of the batched dual pass (the JSON written by ``benchmarks/policy_speed.py``),
-- success per task of the base variant under the evaluation protocol (an evaluation folder's ``episodes.jsonl``).
+- success per task of the base variant under the evaluation protocol (an evaluation folder's ``episodes.jsonl``),
+- optionally, success per replan interval (``--sweep``: evaluation folders of the same policy that differ in
+  ``--protocol.replan``), the measurement that chooses the interval.
 
     python benchmarks/base_policy_record.py --run runs/t56/policy --speed results/policy_speed.json \
-        --eval runs/t56/eval/main --out results/base_policy.json
+        --eval runs/t56/eval/main --sweep runs/t56/eval/replan1 runs/t56/eval/replan2 --out results/base_policy.json
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ def main(argv=None) -> None:
     p.add_argument("--run", required=True, help="training run folder (checkpoint/, log.jsonl)")
     p.add_argument("--speed", required=True, help="JSON written by benchmarks/policy_speed.py")
     p.add_argument("--eval", required=True, help="evaluation folder holding episodes.jsonl and protocol.json")
+    p.add_argument("--sweep", nargs="*", default=[], help="evaluation folders differing in the replan interval")
     p.add_argument("--variant", default="base")
     p.add_argument("--out", default="results/base_policy.json")
     a = p.parse_args(argv)
@@ -51,6 +54,24 @@ def main(argv=None) -> None:
     cells = summarize(episodes)[a.variant]
     mean, std, per_seed = variant_mean(cells)
     protocol = json.loads((eval_dir / "protocol.json").read_text())["protocol"]
+    sweep = {}
+    for folder in [eval_dir, *map(Path, a.sweep)]:
+        eps = [e for e in read_episodes(folder / "episodes.jsonl") if e.get("variant") == a.variant]
+        if not eps:
+            raise SystemExit(f"{folder}: no episodes of variant {a.variant!r}")
+        prot = json.loads((folder / "protocol.json").read_text())["protocol"]
+        c = summarize(eps)[a.variant]
+        sweep[str(prot["replan"])] = {
+            "folder": str(folder),
+            "mean": variant_mean(c)[0],
+            "per_task": {str(t): {"successes": x.successes, "trials": x.trials} for t, x in c.items()},
+            "tasks": prot["tasks"],
+            "trials": prot["trials"],
+            "seeds": prot["seeds"],
+            "mean_policy_queries": float(np.mean([e.get("queries", 0) for e in eps])),
+            "mean_episode_seconds": float(np.mean([e.get("wall_s", 0.0) for e in eps])),
+            "mean_steps": float(np.mean([e["steps"] for e in eps])),
+        }
     median_sps = float(np.median(sps)) if sps else None
     out = {
         "policy": cfg["policy"],
@@ -94,6 +115,7 @@ def main(argv=None) -> None:
                 for t, c in cells.items()
             },
         },
+        "success_by_replan": dict(sorted(sweep.items(), key=lambda kv: int(kv[0]))),
         "command": "python benchmarks/base_policy_record.py " + " ".join(sys.argv[1:] if argv is None else argv),
         "date": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
         "machine": machine_description(),

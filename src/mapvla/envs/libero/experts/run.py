@@ -9,8 +9,11 @@ import numpy as np
 from mapvla.envs.libero.env import LiberoEnv, SimulatorError
 from mapvla.envs.libero.experts.base import ScriptedExpert
 
-#: A step whose action moves less than this (position and rotation) with an unchanged gripper is a no-op.
+#: A step whose action moves less than this (position and rotation) with an unchanged gripper command, while
+#: the fingers are at rest, is a no-op.
 NOOP_TOL = 1e-4
+#: Fingers whose joint positions changed by more than this (m) over the last step are still moving.
+FINGER_REST_TOL = 1e-4
 
 
 @dataclass(frozen=True)
@@ -60,9 +63,17 @@ class ExpertEpisode:
     error: str | None = None
 
 
-def is_noop(action: np.ndarray, prev_gripper: float | None) -> bool:
+def is_noop(action: np.ndarray, prev_gripper: float | None, finger_motion: float = 0.0) -> bool:
+    """A step that changes nothing: no arm motion, the same gripper command as before, the fingers at rest.
+
+    The finger condition matters for scripted experts, which hold still while the gripper closes or opens
+    (robosuite moves the fingers over a dozen steps): dropping those steps, as the usual no-op filter for
+    human LIBERO demos does, leaves demonstrations that close and lift at once, and a policy cloned from
+    them lifts with open fingers. ``finger_motion``: largest change of a finger joint over the last step.
+    """
     small = np.linalg.norm(action[:6]) < NOOP_TOL
-    return bool(small and (prev_gripper is None or action[6] == prev_gripper))
+    same_command = prev_gripper is None or action[6] == prev_gripper
+    return bool(small and same_command and finger_motion <= FINGER_REST_TOL)
 
 
 def run_expert(
@@ -89,11 +100,13 @@ def run_expert(
     expert.reset(env, rng)
     rec: dict[str, list] = {k: [] for k in ("s", "a", "k", "p", "q", "g", "sim", "goal")}
     success, steps, after, prev_g, error = False, 0, 0, None, None
+    prev_fingers = np.asarray(obs.raw["gripper_qpos"], dtype=np.float64)
+    finger_motion = 0.0
     n = np.zeros(3)
     noise_rng = np.random.default_rng(rng.integers(2**63)) if noise.std > 0 else None
     while steps < max_steps:
         action, stage = expert.act(env)
-        keep = not (drop_noops and is_noop(action, prev_g))
+        keep = not (drop_noops and is_noop(action, prev_g, finger_motion))
         if record and keep:
             rec["s"].append(obs.state)
             rec["a"].append(action.astype(np.float32))
@@ -113,6 +126,8 @@ def run_expert(
             error = str(e)
             break
         obs = res.observation
+        fingers = np.asarray(obs.raw["gripper_qpos"], dtype=np.float64)
+        finger_motion, prev_fingers = float(np.max(np.abs(fingers - prev_fingers))), fingers
         steps += 1
         if res.success:
             success = True
