@@ -364,10 +364,8 @@ def write_report(
                 continue
             bm, bs, _ = variant_mean(b)
             mm, mstd, _ = variant_mean(m)
-            rel = (mm - bm) / bm * 100 if bm > 0 else float("nan")
-            rows.append(
-                f"| {p} | {pct(bm)} ± {pct(bs)} | {pct(mm)} ± {pct(mstd)} | {100 * (mm - bm):+.1f} | {rel:+.1f}% |"
-            )
+            rel = f"{(mm - bm) / bm * 100:+.1f}%" if bm > 0 else "n/a (base 0%)"
+            rows.append(f"| {p} | {pct(bm)} ± {pct(bs)} | {pct(mm)} ± {pct(mstd)} | {100 * (mm - bm):+.1f} | {rel} |")
         md += ["\n".join(rows), ""]
         names = [f"{v}@{p}" for p in PERTURBATIONS for v in ("base", "mapvla")]
         plot_summary(sec, names, out / "perturbations.png", title="success under visual perturbations")

@@ -147,8 +147,8 @@ MUGS = {
 
 
 #: Grasp depths below the top (book, task 5) and below the rim (white mug, task 6) that leave a cloned policy
-#: margin: a policy trained on grasps 1.6 cm deep closed about 1 cm too high and lost the object, so these
-#: experts grasp deeper than a bare expert would need to (docs/libero.md, "Grasp margin").
+#: margin: one that closes a centimetre early still holds the object by 2 cm of it. Deeper than the experts
+#: themselves need (1.6 cm); docs/libero.md, "Grasp margin".
 MARGIN_DEPTH_BOOK = 0.035
 MARGIN_DEPTH_MUG = 0.03
 
