@@ -47,20 +47,21 @@ def main(argv=None) -> None:
     batch = tr["train_config"]["batch_size"]
     steps = tr["step"]
     speed = json.loads(Path(a.speed).read_text())
-    eval_dir = Path(a.eval)
-    episodes = [e for e in read_episodes(eval_dir / "episodes.jsonl") if e.get("variant") == a.variant]
-    if not episodes:
-        raise SystemExit(f"{eval_dir}: no episodes of variant {a.variant!r}")
-    cells = summarize(episodes)[a.variant]
-    mean, std, per_seed = variant_mean(cells)
-    protocol = json.loads((eval_dir / "protocol.json").read_text())["protocol"]
-    sweep = {}
-    for folder in [eval_dir, *map(Path, a.sweep)]:
+
+    def read_eval(folder: Path) -> tuple[list[dict], dict, dict]:
+        """(episodes of the variant, their per-task cells, the folder's protocol)."""
         eps = [e for e in read_episodes(folder / "episodes.jsonl") if e.get("variant") == a.variant]
         if not eps:
             raise SystemExit(f"{folder}: no episodes of variant {a.variant!r}")
         prot = json.loads((folder / "protocol.json").read_text())["protocol"]
-        c = summarize(eps)[a.variant]
+        return eps, summarize(eps)[a.variant], prot
+
+    evals = {Path(a.eval): read_eval(Path(a.eval))}
+    evals.update({Path(f): read_eval(Path(f)) for f in a.sweep})
+    _, cells, protocol = evals[Path(a.eval)]
+    mean, std, per_seed = variant_mean(cells)
+    sweep = {}
+    for folder, (eps, c, prot) in evals.items():
         sweep[str(prot["replan"])] = {
             "folder": str(folder),
             "mean": variant_mean(c)[0],

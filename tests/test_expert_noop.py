@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from mapvla.envs.libero.experts.run import FINGER_REST_TOL, NOOP_TOL, is_noop
+from mapvla.data.episode import FINGER_REST_TOL, NOOP_TOL, is_noop
 
 HAVE_LIBERO = importlib.util.find_spec("libero") is not None
 

@@ -8,6 +8,26 @@ import numpy as np
 
 from mapvla.envs.base import ACTION_DIM, STATE_DIM
 
+#: A step whose action moves less than this (position and rotation) with an unchanged gripper command, while
+#: the fingers are at rest, is a no-op.
+NOOP_TOL = 1e-4
+#: Fingers whose joint positions changed by more than this (m) over the last step are still moving.
+FINGER_REST_TOL = 1e-4
+
+
+def is_noop(action: np.ndarray, prev_gripper: float | None, finger_motion: float = 0.0) -> bool:
+    """A step that changes nothing: no arm motion, the same gripper command as before, the fingers at rest.
+
+    The finger condition matters for scripted experts, which hold still while the gripper closes or opens
+    (robosuite moves the fingers over a dozen steps): dropping those steps, as the usual no-op filter for
+    human LIBERO demos does, leaves demonstrations that close and lift at once, and a policy cloned from
+    them lifts with open fingers. ``finger_motion``: largest change of a finger joint over the last step
+    (0 where it is not known: the rule for human demos).
+    """
+    small = np.linalg.norm(action[:6]) < NOOP_TOL
+    same_command = prev_gripper is None or action[6] == prev_gripper
+    return bool(small and same_command and finger_motion <= FINGER_REST_TOL)
+
 
 class EpisodeError(ValueError):
     """An episode whose arrays disagree (lengths, shapes, non-finite values)."""

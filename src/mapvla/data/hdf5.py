@@ -36,12 +36,11 @@ from pathlib import Path
 
 import numpy as np
 
-from mapvla.data.episode import Episode, EpisodeError
+from mapvla.data.episode import Episode, EpisodeError, is_noop
 from mapvla.data.lerobot import DatasetError, DatasetWriter
 
 #: mapvla camera -> dataset name in ``obs/``
 HDF5_CAMERAS = {"agentview": "agentview_rgb", "wrist": "eye_in_hand_rgb"}
-NOOP_TOL = 1e-4
 
 
 def axisangle2quat(vec: np.ndarray) -> np.ndarray:
@@ -124,13 +123,12 @@ def _policy_view(images: np.ndarray, convention: str, where: str) -> np.ndarray:
 
 
 def _noop_keep(actions: np.ndarray) -> np.ndarray:
-    """Frames to keep when dropping no-op actions (tiny motion with an unchanged gripper), as mapvla's
-    expert recording and OpenVLA's LIBERO regeneration do."""
+    """Frames to keep when dropping no-op actions (tiny motion with an unchanged gripper command), as
+    OpenVLA's LIBERO regeneration does: :func:`~mapvla.data.episode.is_noop` without the finger condition."""
     keep = np.ones(len(actions), dtype=bool)
     prev = None
     for i, a in enumerate(actions):
-        if np.linalg.norm(a[:6]) < NOOP_TOL and (prev is None or a[6] == prev):
-            keep[i] = False
+        keep[i] = not is_noop(a, prev)
         prev = a[6]
     return keep
 

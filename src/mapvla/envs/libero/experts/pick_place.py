@@ -146,6 +146,8 @@ MUGS = {
 }
 
 
+#: How far below a mug's rim the gripper site closes, by default.
+RIM_DEPTH = 0.016
 #: Grasp depths below the top (book, task 5) and below the rim (white mug, task 6) that leave a cloned policy
 #: margin: one that closes a centimetre early still holds the object by 2 cm of it. Deeper than the experts
 #: themselves need (1.6 cm); docs/libero.md, "Grasp margin".
@@ -168,7 +170,7 @@ class MugGrasp(PlannedGrasp):
     within ``spread`` (rad) of the side opposite the handle, keeping the open gripper clear of neighbours.
     ``depth``: how far below the rim the gripper site closes."""
 
-    def __init__(self, obj: str, depth: float = 0.016, spread: float = 1.2):
+    def __init__(self, obj: str, depth: float = RIM_DEPTH, spread: float = 1.2):
         super().__init__(obj)
         self.shape, self.depth, self.spread = mug_shape(obj), depth, spread
 
@@ -192,7 +194,7 @@ class MugGrasp(PlannedGrasp):
 
 
 def mug_on_plate(
-    env, mug: str, label: str, plate: str, plate_label: str, rng, style: Style, depth: float = 0.016
+    env, mug: str, label: str, plate: str, plate_label: str, rng, style: Style, depth: float = RIM_DEPTH
 ) -> list[Stage]:
     """Grasp a mug by its rim (``depth`` below it) and set it down centred on a plate (LIBERO's ``On`` wants
     the mug's body origin within 3 cm of the plate's, the mug touching the plate)."""

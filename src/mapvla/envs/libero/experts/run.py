@@ -6,14 +6,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mapvla.data.episode import is_noop
 from mapvla.envs.libero.env import LiberoEnv, SimulatorError
 from mapvla.envs.libero.experts.base import ScriptedExpert
-
-#: A step whose action moves less than this (position and rotation) with an unchanged gripper command, while
-#: the fingers are at rest, is a no-op.
-NOOP_TOL = 1e-4
-#: Fingers whose joint positions changed by more than this (m) over the last step are still moving.
-FINGER_REST_TOL = 1e-4
 
 
 @dataclass(frozen=True)
@@ -61,19 +56,6 @@ class ExpertEpisode:
     sim_states: list[np.ndarray] = field(default_factory=list)  # (T,) flattened MuJoCo states, if recorded
     goal_progress: list[list[bool]] = field(default_factory=list)  # per kept step, if recorded
     error: str | None = None
-
-
-def is_noop(action: np.ndarray, prev_gripper: float | None, finger_motion: float = 0.0) -> bool:
-    """A step that changes nothing: no arm motion, the same gripper command as before, the fingers at rest.
-
-    The finger condition matters for scripted experts, which hold still while the gripper closes or opens
-    (robosuite moves the fingers over a dozen steps): dropping those steps, as the usual no-op filter for
-    human LIBERO demos does, leaves demonstrations that close and lift at once, and a policy cloned from
-    them lifts with open fingers. ``finger_motion``: largest change of a finger joint over the last step.
-    """
-    small = np.linalg.norm(action[:6]) < NOOP_TOL
-    same_command = prev_gripper is None or action[6] == prev_gripper
-    return bool(small and same_command and finger_motion <= FINGER_REST_TOL)
 
 
 def run_expert(
