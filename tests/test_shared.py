@@ -1,0 +1,100 @@
+"""The bottom layer: atomic writes, JSON encoding, run state, and the rule that it imports nothing above it."""
+
+from __future__ import annotations
+
+import ast
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mapvla.shared import io
+from mapvla.shared.train_state import RunStateError, check_meta, has_run_state, load_run_state, save_run_state
+
+SHARED = Path(__file__).resolve().parents[1] / "src" / "mapvla" / "shared"
+
+
+def test_shared_imports_nothing_above_it():
+    for f in SHARED.glob("*.py"):
+        for node in ast.walk(ast.parse(f.read_text(encoding="utf-8"))):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module]
+            for n in names:
+                assert not n.startswith("mapvla.") or n.startswith("mapvla.shared"), f"{f.name} imports {n}"
+
+
+def test_json_default_encodes_numpy_and_refuses_the_unknown():
+    obj = {"a": np.arange(3), "b": np.float32(1.5), "c": (1, 2), "d": np.int64(4), "e": np.bool_(True)}
+    assert json.loads(io.dumps(obj)) == {"a": [0, 1, 2], "b": 1.5, "c": [1, 2], "d": 4, "e": True}
+    with pytest.raises(TypeError, match="object"):
+        io.dumps({"x": object()})
+
+
+def test_write_json_replaces_atomically_and_leaves_no_tmp(tmp_path):
+    p = tmp_path / "sub" / "x.json"
+    io.write_json(p, {"v": 1})
+    io.write_json(p, {"v": 2})
+    assert json.loads(p.read_text()) == {"v": 2}
+    assert not io.tmp_path(p).exists()
+
+
+def test_failed_write_keeps_the_old_file(tmp_path):
+    p = tmp_path / "x.json"
+    io.write_json(p, {"v": 1})
+    with pytest.raises(TypeError):
+        io.write_json(p, {"v": object()})
+    assert json.loads(p.read_text()) == {"v": 1}
+
+
+def test_save_tensors_numpy_and_torch(tmp_path):
+    from safetensors.numpy import load_file as load_np
+    from safetensors.torch import load_file as load_t
+
+    io.save_tensors(tmp_path / "a.safetensors", {"x": np.arange(6, dtype=np.float32).reshape(2, 3)})
+    np.testing.assert_array_equal(load_np(str(tmp_path / "a.safetensors"))["x"], np.arange(6).reshape(2, 3))
+    io.save_tensors(tmp_path / "b.safetensors", {"y": torch.ones(2)}, commit_now=False)
+    assert not (tmp_path / "b.safetensors").exists()
+    io.commit([tmp_path / "b.safetensors"])
+    assert torch.equal(load_t(str(tmp_path / "b.safetensors"))["y"], torch.ones(2))
+
+
+def test_append_jsonl_flushes_each_record(tmp_path):
+    p = tmp_path / "log.jsonl"
+    with open(p, "a", encoding="utf-8") as f:
+        io.append_jsonl(f, {"i": 1})
+        assert p.read_text().splitlines() == ['{"i": 1}']  # on disk before the file is closed
+        io.append_jsonl(f, {"i": np.int32(2)})
+    assert [json.loads(x)["i"] for x in p.read_text().splitlines()] == [1, 2]
+
+
+def test_run_state_round_trip_restores_optimizer_and_rng(tmp_path):
+    torch.manual_seed(0)
+    w = torch.nn.Parameter(torch.randn(4))
+    opt = torch.optim.AdamW([w], lr=0.1)
+    gen = torch.Generator().manual_seed(3)
+    for _ in range(3):
+        opt.zero_grad()
+        (w**2).sum().backward()
+        opt.step()
+    torch.randn(2, generator=gen)
+    assert not has_run_state(tmp_path, "s")
+    save_run_state(tmp_path, "s", {"w": w.detach()}, opt, gen, {"step": 3, "hash": "h"})
+    assert has_run_state(tmp_path, "s")
+    expected_next = torch.randn(5, generator=gen)
+
+    w2 = torch.nn.Parameter(torch.zeros(4))
+    opt2 = torch.optim.AdamW([w2], lr=0.1)
+    gen2 = torch.Generator().manual_seed(99)
+    tensors, info = load_run_state(tmp_path, "s", opt2, gen2)
+    assert info["step"] == 3 and torch.equal(tensors["w"], w.detach())
+    assert torch.equal(torch.randn(5, generator=gen2), expected_next)
+    a, b = opt.state_dict()["state"][0], opt2.state_dict()["state"][0]
+    assert torch.equal(a["exp_avg"], b["exp_avg"]) and torch.equal(a["exp_avg_sq"], b["exp_avg_sq"])
+    check_meta(tmp_path, info, {"hash": "h"}, ["hash"], "use another folder")
+    with pytest.raises(RunStateError, match="different hash .*use another folder"):
+        check_meta(tmp_path, info, {"hash": "other"}, ["hash"], "use another folder")
