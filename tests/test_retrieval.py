@@ -8,7 +8,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mapvla.offline.segmentation import ALL_COLUMNS, StateFeatures
 from mapvla.online.retrieval import (
     DEFAULT_RETRIEVAL_FEATURES,
     RetrievalResult,
@@ -18,6 +17,7 @@ from mapvla.online.retrieval import (
     retrieve,
     stage_retrieval_accuracy,
 )
+from mapvla.shared.features import ALL_COLUMNS, StateFeatures
 
 FAST = settings(max_examples=50, deadline=None)
 

@@ -13,18 +13,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from mapvla.offline.segmentation import (
-    ALL_COLUMNS,
-    StateFeatures,
-    adjusted_rand_index,
-    evaluate_segmentation_settings,
-    gripper_events,
-    rdp_keyposes,
-    segment_distances,
-    segment_task,
-    stage_agreement,
-    stage_labels,
-)
+from mapvla.offline.agreement import adjusted_rand_index, evaluate_segmentation_settings, stage_agreement
+from mapvla.offline.segmentation import gripper_events, rdp_keyposes, segment_distances, stage_labels
+from mapvla.offline.task_segmentation import segment_task
+from mapvla.shared.features import ALL_COLUMNS, StateFeatures
 
 FAST = settings(max_examples=60, deadline=None)
 

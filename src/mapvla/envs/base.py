@@ -12,27 +12,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-#: Names of the two cameras every policy in mapvla sees, in a fixed order.
-CAMERAS: tuple[str, ...] = ("agentview", "wrist")
+from mapvla.shared.schema import ACTION_DIM, CAMERAS, STATE_DIM, Observation
 
-#: The 8-D robot state used throughout: eef position (3), eef orientation as axis-angle (3), gripper qpos (2).
-STATE_DIM = 8
-ACTION_DIM = 7
-
-
-@dataclass
-class Observation:
-    """One observation of the robot and the scene.
-
-    ``state`` is the 8-D robot state; ``images`` maps camera name to an HxWx3 uint8 image (already in the
-    policy's orientation) and is ``None`` on steps that were not rendered. ``raw`` keeps the raw simulator
-    quantities (eef position and quaternion, gripper qpos) that the state was made from.
-    """
-
-    state: np.ndarray
-    instruction: str
-    images: dict[str, np.ndarray] | None = None
-    raw: dict[str, np.ndarray] = field(default_factory=dict)
+__all__ = ["CAMERAS", "STATE_DIM", "ACTION_DIM", "Observation", "StepResult", "Env"]
 
 
 @dataclass

@@ -13,9 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from mapvla.offline.agreement import stage_agreement
 from mapvla.offline.library import MemoryLibrary
-from mapvla.offline.segmentation import StateFeatures, stage_agreement
 from mapvla.online.retrieval import DEFAULT_RETRIEVAL_FEATURES, stage_retrieval_accuracy
+from mapvla.shared.features import StateFeatures
 
 
 def retrieval_accuracy(

@@ -21,7 +21,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from mapvla.offline.segmentation import check_demos, check_index_array, check_trajectory
+from mapvla.shared.checks import check_demos, check_index_array, check_trajectory
 
 _BATCH_ELEMS = 1 << 21  # (pair, cell-of-anti-diagonal, column) elements per stacked step of medoid_costs
 

@@ -22,10 +22,10 @@ from mapvla.data.episode import Episode
 from mapvla.data.frames import FrameSet
 from mapvla.offline.library import MemoryLibrary, TaskMemory
 from mapvla.offline.prompts import GRANULARITIES, PromptLayout
-from mapvla.offline.segmentation import DEFAULT_SEGMENTATION_FEATURES, StateFeatures, segment_task
+from mapvla.offline.task_segmentation import segment_task
 from mapvla.offline.tuning import PrefixCache, TuneConfig, tune_prompts
-from mapvla.online.retrieval import DEFAULT_RETRIEVAL_FEATURES
 from mapvla.policies.base import VLAPolicy
+from mapvla.shared.features import DEFAULT_RETRIEVAL_FEATURES, DEFAULT_SEGMENTATION_FEATURES, StateFeatures
 
 
 @dataclass(frozen=True)

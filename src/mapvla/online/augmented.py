@@ -19,12 +19,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from mapvla.envs.base import Observation
 from mapvla.offline.library import MemoryLibrary
-from mapvla.offline.segmentation import StateFeatures
 from mapvla.online.ensemble import ensemble
 from mapvla.online.retrieval import DEFAULT_RETRIEVAL_FEATURES, Retriever, pad_window
 from mapvla.policies.base import PrefixEmbedding, VLAPolicy
+from mapvla.shared.features import StateFeatures
+from mapvla.shared.schema import Observation
 
 MODES = ("base", "universal", "task", "stage", "mapvla")
 

@@ -22,17 +22,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mapvla.offline.segmentation import (
-    StateFeatures,
-    check_demos,
-    check_index_array,
-    check_trajectory,
-)
-
-#: Default features for retrieval: end-effector position and gripper finger qpos, unscaled (both in
-#: metres). Orientation (axis-angle) is left out by default: it is in radians, and axis-angle jumps by
-#: about 2*pi when the rotation angle passes pi (the gripper-down pose is close to it).
-DEFAULT_RETRIEVAL_FEATURES = StateFeatures.from_groups(position=1.0, gripper=1.0)
+from mapvla.shared.checks import check_demos, check_index_array, check_trajectory
+from mapvla.shared.features import DEFAULT_RETRIEVAL_FEATURES, StateFeatures
 
 _EPS = np.finfo(np.float64).eps
 

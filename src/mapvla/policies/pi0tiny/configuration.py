@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
-from mapvla.envs.base import ACTION_DIM, CAMERAS, STATE_DIM
+from mapvla.shared.schema import ACTION_DIM, CAMERAS, STATE_DIM
 
 
 @dataclass(frozen=True)

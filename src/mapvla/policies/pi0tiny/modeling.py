@@ -24,10 +24,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mapvla.envs.base import Observation
 from mapvla.policies.base import PolicyInput, PrefixEmbedding, make_fingerprint, tensor_hash
 from mapvla.policies.pi0tiny.configuration import Pi0TinyConfig
 from mapvla.policies.pi0tiny.processing import HashTokenizer, Normalizer, images_to_tensor
+from mapvla.shared.schema import Observation
 
 
 class ConvStem(nn.Module):
