@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from fractions import Fraction
 from itertools import combinations
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -232,6 +233,59 @@ def test_gripper_events_chatter_suppressed_by_hysteresis():
     g = np.array([0.0, 1.0, 0.49, 0.51, 0.49, 0.51, 1.0, 0.0])
     assert gripper_events(g, 0.5, hysteresis=0.0).tolist() == [1, 2, 3, 4, 5, 7]
     assert gripper_events(g, 0.5, hysteresis=0.1).tolist() == [1, 7]
+
+
+@given(
+    levels=st.lists(st.floats(0.0, 0.05), min_size=1, max_size=4),
+    ramp=st.integers(2, 8),
+    hold=st.integers(12, 40),
+    drift=st.floats(0.0, 0.003),
+)
+@FAST
+def test_gripper_events_each_grasp_found_whatever_its_closed_width(levels, ramp, hold, drift):
+    # open (0.08), then grasps that close to different widths (what is held decides), each released again;
+    # a slow drift while closed (an object slipping) stays below a fast move and is no event
+    pieces, ramps = [np.full(hold, 0.08)], []
+    for w in levels:
+        for a, b in ((0.08, w), (w, 0.08)):
+            ramps.append(sum(len(x) for x in pieces))
+            pieces.append(np.linspace(a, b, ramp + 1)[1:])
+            flat = np.full(hold, b)
+            if b == w:
+                flat = flat + drift * np.linspace(0, 1, hold)
+            pieces.append(flat)
+    g = np.concatenate(pieces)
+    ev = gripper_events(g)
+    assert len(ev) == 2 * len(levels)
+    for e, r in zip(ev, ramps, strict=True):
+        assert r <= e <= r + ramp  # inside its ramp
+
+
+def test_gripper_events_a_slow_drift_is_no_event():
+    closed = np.concatenate([np.full(20, 0.08), np.linspace(0.08, 0.03, 6), np.linspace(0.03, 0.044, 20)])
+    g = np.concatenate([closed, np.full(20, 0.044)])
+    assert len(gripper_events(g)) == 1
+
+
+def test_gripper_events_find_every_grasp_and_release_of_the_recorded_experts():
+    # the committed dataset: task 5 (one grasp of the book) and task 6 (the mug closes to 6 mm, the pudding
+    # box to 47 mm: one threshold over the whole trajectory used to miss the second grasp)
+    from mapvla.data.lerobot import open_dataset
+
+    ds = open_dataset(Path(__file__).resolve().parents[1] / "artifacts" / "data" / "libero10-t5t6")
+    seen = {5: 0, 6: 0}
+    for m in ds.iter_meta():
+        ep = ds.episode(m.episode_index, images=False)
+        cmd = np.flatnonzero(np.diff(np.sign(ep.actions[:, 6])) != 0) + 1
+        ev = gripper_events(ep.states[:, 6:8])
+        # every event follows its own command within 12 frames (in order), and only a command in the last
+        # few frames of an episode (the fingers barely move before it ends) may go without an event
+        assert len(ev) <= len(cmd), (m.episode_index, ev, cmd)
+        lag = ev - cmd[: len(ev)]
+        assert np.all((lag >= 0) & (lag <= 12)), (m.episode_index, ev, cmd)
+        assert np.all(cmd[len(ev) :] + 6 >= len(ep.actions)), (m.episode_index, ev, cmd)
+        seen[m.task_id] += len(ev)
+    assert seen[5] >= 40 and seen[6] >= 40 * 3
 
 
 def test_gripper_events_no_switch():

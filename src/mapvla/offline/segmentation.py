@@ -125,36 +125,47 @@ def gripper_events(
     *,
     hysteresis: float | None = None,
     min_range: float = 0.005,
+    window: int = 6,
 ) -> np.ndarray:
     """Frames where the gripper switches between open and closed.
 
     ``gripper`` is a 1-D signal or the ``(T, 2)`` finger qpos (then the opening width ``q0 - q1`` is used).
-    The signal is binarised with a Schmitt trigger: it counts as *high* once it exceeds
-    ``threshold + hysteresis`` and as *low* once it drops below ``threshold - hysteresis``, keeping its
-    previous state in between (the first frame is high when ``>= threshold``). Defaults: ``threshold``
-    the middle of the signal's range, ``hysteresis`` 10 % of the range. A signal whose range is below
-    ``min_range`` (default 5 mm of opening width) never switches and gives no events.
-
     Returns the sorted indices ``t >= 1`` of the first frame in each new state (int64, maybe empty).
+
+    Default (``threshold=None``): each grasp and release is found on its own. The closed width depends on
+    what is held (task 6 closes to 6 mm on the mug and to 47 mm on the pudding box), so one threshold for
+    the whole trajectory misses the grasps that close to a wide width. Instead an event is a *fast move*
+    (:func:`gripper_moves`): the fingers open or close by at least ``swing = max(min_range, 2 *
+    hysteresis)`` within ``window`` frames (they travel their whole stroke in about 6-10 frames at 20 Hz),
+    and the event is the first frame past the middle between the move's start and end widths. Slow drifts
+    are not events: a book slipping in closed fingers widens them by 14 mm over 20 frames. ``hysteresis``
+    defaults to 12.5 % of the signal's range (so ``swing`` to a quarter of it); a signal whose range is
+    below ``min_range`` (default 5 mm of opening width) gives no events.
+
+    With an explicit ``threshold`` the signal is binarised with one Schmitt trigger instead: *high* once
+    it exceeds ``threshold + hysteresis`` (default 10 % of the range), *low* once it drops below
+    ``threshold - hysteresis``, keeping its previous state in between (the first frame is high when
+    ``>= threshold``).
     """
     g = gripper_signal(gripper)
     lo, hi = float(g.min()), float(g.max())
-    if threshold is None:
-        if hi - lo < min_range:
-            return np.zeros(0, dtype=np.int64)
-        thr = 0.5 * (lo + hi)
-    else:
-        if isinstance(threshold, bool) or not isinstance(threshold, numbers.Real):
-            raise ValueError(f"gripper_events: threshold must be a real number, got {threshold!r}")
-        thr = float(threshold)
-        if not math.isfinite(thr):
-            raise ValueError(f"gripper_events: threshold must be finite, got {threshold!r}")
     if hysteresis is None:
-        h = 0.1 * (hi - lo)
+        h = (0.125 if threshold is None else 0.1) * (hi - lo)
     else:
         h = float(hysteresis)
         if not math.isfinite(h) or h < 0:
             raise ValueError(f"gripper_events: hysteresis must be finite and >= 0, got {hysteresis!r}")
+    if threshold is None:
+        if isinstance(window, bool) or not isinstance(window, numbers.Integral) or window < 1:
+            raise ValueError(f"gripper_events: window must be an integer >= 1, got {window!r}")
+        if hi - lo < min_range:
+            return np.zeros(0, dtype=np.int64)
+        return _move_events(g, max(float(min_range), 2.0 * h), int(window))
+    if isinstance(threshold, bool) or not isinstance(threshold, numbers.Real):
+        raise ValueError(f"gripper_events: threshold must be a real number, got {threshold!r}")
+    thr = float(threshold)
+    if not math.isfinite(thr):
+        raise ValueError(f"gripper_events: threshold must be finite, got {threshold!r}")
     # decided[t] = 1 (high), 0 (low) or -1 (inside the band: keep the previous state)
     decided = np.full(len(g), -1, dtype=np.int64)
     decided[g > thr + h] = 1
@@ -164,6 +175,38 @@ def gripper_events(
     last = np.maximum.accumulate(np.where(decided >= 0, np.arange(len(g)), 0))
     state = decided[last]
     return (np.flatnonzero(np.diff(state) != 0) + 1).astype(np.int64)
+
+
+def gripper_moves(g: np.ndarray, swing: float, window: int) -> list[tuple[int, int]]:
+    """The fast moves of a gripper signal: maximal runs of frames ``t`` whose change over the next ``window``
+    frames, ``g[t + window] - g[t]``, is at least ``swing`` in one direction. Adjacent runs of the same
+    direction are one move. Returns ``(first, last)`` frames of each move, where ``last`` is the end of the
+    final window (clipped to the signal)."""
+    n = len(g)
+    if n < 2:
+        return []
+    ahead = g[np.minimum(np.arange(n - 1) + window, n - 1)] - g[: n - 1]
+    sign = np.where(ahead >= swing, 1, np.where(ahead <= -swing, -1, 0))
+    moves: list[tuple[int, int, int]] = []  # (direction, first, last)
+    for i in np.flatnonzero(sign):
+        s, last = int(sign[i]), min(int(i) + window, n - 1)
+        if moves and moves[-1][0] == s and i <= moves[-1][2]:
+            moves[-1] = (s, moves[-1][1], last)
+        elif moves and moves[-1][0] == s and not np.any(sign[moves[-1][1] : i] == -s):
+            moves[-1] = (s, moves[-1][1], last)  # the same move after a pause: still one move
+        else:
+            moves.append((s, int(i), last))
+    return [(a, b) for _, a, b in moves]
+
+
+def _move_events(g: np.ndarray, swing: float, window: int) -> np.ndarray:
+    events = []
+    for a, b in gripper_moves(g, swing, window):
+        mid = 0.5 * (g[a] + g[b])
+        seg = g[a + 1 : b + 1]
+        past = seg < mid if g[b] < g[a] else seg > mid
+        events.append(a + 1 + int(np.argmax(past)))
+    return np.asarray(events, dtype=np.int64)
 
 
 # --------------------------------------------------------------------------------------------------------
