@@ -25,6 +25,13 @@ class EpisodeResult:
     queries: int
     stages: list[int] = field(default_factory=list)  # current stage after each query (retrieval modes)
     alphas: list[float] = field(default_factory=list)  # ensembling weight per query (mapvla mode)
+    # per query (mapvla mode): squared distance of the memory / base chunk to the reference actions, whole
+    # chunk and gripper column alone; and the retrieval distance (retrieval modes)
+    d_mem: list[float] = field(default_factory=list)
+    d_base: list[float] = field(default_factory=list)
+    d_mem_gripper: list[float] = field(default_factory=list)
+    d_base_gripper: list[float] = field(default_factory=list)
+    retrieval_distance: list[float] = field(default_factory=list)
     retrieval_ms: list[float] = field(default_factory=list)
     policy_ms: list[float] = field(default_factory=list)
     true_stages: list[int] = field(default_factory=list)  # unused by rollouts; filled by diagnostics
@@ -69,6 +76,10 @@ def run_episode(
                     res.stages.append(info["stage"])
                 if "alpha" in info:
                     res.alphas.append(info["alpha"])
+                    for key in ("d_mem", "d_base", "d_mem_gripper", "d_base_gripper"):
+                        getattr(res, key).append(info[key])
+                if "distance" in info:
+                    res.retrieval_distance.append(info["distance"])
                 res.retrieval_ms.append(info.get("retrieval_ms", 0.0))
                 res.policy_ms.append(info.get("policy_ms", 0.0))
             else:

@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from mapvla.eval.runner import Cell, read_episodes, summarize, variant_mean
+from mapvla.eval.stats import compare_variants, wilson
+from mapvla.shared.provenance import machine_description
 
 ABLATION = ("base", "universal", "task", "stage", "mapvla")
 ABLATION_LABELS = {
@@ -58,11 +60,26 @@ def _protocol_line(sec: Section) -> str:
         f"*Protocol: {p['suite']}, tasks {p['tasks']}, {p['trials']} trials per task and seed (init states "
         f"0..{p['trials'] - 1}), seeds {p['seeds']}, replan every {p['replan']} steps, max steps "
         f"{p['max_steps'] or 'suite default (520)'}, {p['num_wait_steps']} wait steps, {p['image_size']} px renders. "
-        f"Std = standard deviation across seeds of the per-seed success rate.*"
+        "Brackets: 95% Wilson interval over the episodes; ± (only with several seeds): standard deviation "
+        "across seeds of the per-seed success rate.*"
     )
 
 
+def _n_seeds(cells: dict[int, Cell]) -> int:
+    return len({s for c in cells.values() for s in c.per_seed})
+
+
+def _rate(successes: int, trials: int) -> str:
+    """``95.0% (19/20) [76-99]``: rate, counts and the 95% Wilson interval in points."""
+    if not trials:
+        return "–"
+    lo, hi = wilson(successes, trials)
+    return f"{pct(successes / trials)} ({successes}/{trials}) [{100 * lo:.0f}–{100 * hi:.0f}]"
+
+
 def task_table(sec: Section, variants: list[str], labels: dict[str, str] | None = None) -> str:
+    """Success per task and on average, with counts and Wilson intervals; the spread across seeds only
+    where there are several seeds (one seed has no spread to report)."""
     labels = labels or {}
     variants = [v for v in variants if v in sec.cells]
     tasks = sorted({t for v in variants for t in sec.cells[v]})
@@ -72,24 +89,64 @@ def task_table(sec: Section, variants: list[str], labels: dict[str, str] | None 
     for v in variants:
         c = sec.cells[v]
         mean, std, _ = variant_mean(c)
+        several = _n_seeds(c) > 1
+        cells = []
+        for t in tasks:
+            if t not in c:
+                cells.append("–")
+                continue
+            cells.append(_rate(c[t].successes, c[t].trials) + (f" ± {pct(c[t].std)}" if several else ""))
+        n, s = sum(x.trials for x in c.values()), sum(x.successes for x in c.values())
+        avg = _rate(s, n) if abs(s / n - mean) < 1e-9 else f"{pct(mean)} (task mean)"
         rows.append(
             f"| {labels.get(v, v)} | "
-            + " | ".join(f"{pct(c[t].mean)} ± {pct(c[t].std)}" if t in c else "–" for t in tasks)
-            + f" | **{pct(mean)} ± {pct(std)}** |"
+            + " | ".join(cells)
+            + f" | **{avg}**"
+            + (f" ± {pct(std)}" if several else "")
+            + " |"
         )
     return "\n".join(rows)
 
 
 def summary_table(sec: Section, variants: list[str], labels: dict[str, str] | None = None) -> str:
     labels = labels or {}
-    rows = ["| Variant | Success | Std (seeds) | Trials |", "|---|---|---|---|"]
+    rows = ["| Variant | Success (episodes) [95% Wilson] | Std across seeds | Episodes |", "|---|---|---|---|"]
     for v in variants:
         if v not in sec.cells:
             continue
         mean, std, _ = variant_mean(sec.cells[v])
         n = sum(c.trials for c in sec.cells[v].values())
-        rows.append(f"| {labels.get(v, v)} | {pct(mean)} | ± {pct(std)} | {n} |")
+        s = sum(c.successes for c in sec.cells[v].values())
+        spread = f"± {pct(std)}" if _n_seeds(sec.cells[v]) > 1 else "– (one seed)"
+        rows.append(f"| {labels.get(v, v)} | {_rate(s, n)} | {spread} | {n} |")
     return "\n".join(rows)
+
+
+def paired_rows(sec: Section, pairs: list[tuple[str, str]], labels: dict[str, str] | None = None) -> tuple[str, dict]:
+    """The paired comparison table (same task, init state and seed) and its JSON."""
+    labels = labels or {}
+    rows = [
+        "| Comparison | pairs | baseline | variant | difference | 95% CI (paired bootstrap) | better / worse "
+        "| McNemar p |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    out = {}
+    for base, var in pairs:
+        c = compare_variants(sec.episodes, base, var)
+        if c is None:
+            continue
+        out[f"{var} vs {base}"] = c.to_dict()
+        rows.append(
+            f"| {labels.get(var, var)} vs {labels.get(base, base)} | {c.pairs} | {pct(c.baseline_success)} | "
+            f"{pct(c.variant_success)} | **{100 * c.difference:+.1f} pts** | "
+            f"[{100 * c.ci_low:+.1f}, {100 * c.ci_high:+.1f}] | {c.improved} / {c.worsened} | {c.mcnemar_p:.3g} |"
+        )
+    note = (
+        "*Pairs: the same (task, init state, seed) and policy noise under both variants. Interval: percentile "
+        "bootstrap of the mean paired difference, resampling pairs within each task (10,000 resamples). "
+        "McNemar: exact two-sided test on the discordant pairs (better / worse).*"
+    )
+    return ("\n".join(rows) + "\n\n" + note) if out else "", out
 
 
 def latency_stats(episodes: list[dict]) -> dict:
@@ -124,6 +181,66 @@ def alpha_stats(episodes: list[dict], variant: str = "mapvla") -> dict:
         "histogram": hist.tolist(),
         "bin_edges": edges.tolist(),
     }
+
+
+def ensemble_stats(episodes: list[dict], variant: str = "mapvla") -> dict:
+    """What alpha was made of: the distances of the two chunks to the reference actions, per query.
+
+    ``gripper_share`` is the part of ``|d_base - d_mem|`` that comes from the gripper column alone: near 1
+    means alpha moves only when the two chunks disagree on opening or closing the gripper."""
+    rows = [
+        (a, dm, db, gm, gb)
+        for e in episodes
+        if e["variant"] == variant
+        for a, dm, db, gm, gb in zip(
+            e.get("alphas", []),
+            e.get("d_mem", []),
+            e.get("d_base", []),
+            e.get("d_mem_gripper", []),
+            e.get("d_base_gripper", []),
+            strict=False,
+        )
+    ]
+    if not rows:
+        return {}
+    a, dm, db, gm, gb = (np.asarray(x, dtype=np.float64) for x in zip(*rows, strict=True))
+    gap = np.abs(db - dm)
+    share = np.divide(np.abs(gb - gm), gap, out=np.zeros_like(gap), where=gap > 0)
+    decisive = np.abs(a - 0.5) > 0.4
+    return {
+        "queries": int(len(a)),
+        "d_mem_median": float(np.median(dm)),
+        "d_base_median": float(np.median(db)),
+        "memory_closer_fraction": float(np.mean(dm < db)),
+        "alpha_between_0.1_and_0.9": float(np.mean((a > 0.1) & (a < 0.9))),
+        "gripper_share_median": float(np.median(share)),
+        "decisive_queries": int(decisive.sum()),
+        "decisive_gripper_share_median": float(np.median(share[decisive])) if decisive.any() else None,
+    }
+
+
+def plot_ensemble(episodes: list[dict], path: Path, variant: str = "mapvla") -> bool:
+    """Histogram of d_base - d_mem (whole chunk) and of its gripper-column part."""
+    db = [x for e in episodes if e["variant"] == variant for x in e.get("d_base", [])]
+    dm = [x for e in episodes if e["variant"] == variant for x in e.get("d_mem", [])]
+    gb = [x for e in episodes if e["variant"] == variant for x in e.get("d_base_gripper", [])]
+    gm = [x for e in episodes if e["variant"] == variant for x in e.get("d_mem_gripper", [])]
+    if not db or len(db) != len(dm) or len(gb) != len(db) or len(gm) != len(db):
+        return False
+    plt = _plt()
+    whole, grip = np.asarray(db) - np.asarray(dm), np.asarray(gb) - np.asarray(gm)
+    lim = float(np.percentile(np.abs(whole), 99)) or 1.0
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    bins = np.linspace(-lim, lim, 41)
+    ax.hist(np.clip(whole, -lim, lim), bins=bins, alpha=0.6, label="whole chunk")
+    ax.hist(np.clip(grip, -lim, lim), bins=bins, alpha=0.6, label="gripper column")
+    ax.set_xlabel("d_base - d_mem (alpha > 0.5 where positive)")
+    ax.set_ylabel("queries")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
 
 
 def stage_jump_stats(episodes: list[dict], variant: str) -> dict:
@@ -243,8 +360,6 @@ def plot_alpha(stats: dict, path: Path) -> None:
 
 
 def machine() -> str:
-    from mapvla.envs.libero.experts.measure import machine_description
-
     return machine_description()
 
 
@@ -278,20 +393,19 @@ def write_report(
         md = blocks.setdefault(1, [])
         md += ["## 1. Main result: base policy vs MAP-VLA", "", _protocol_line(sec), ""]
         md += [task_table(sec, ["base", "mapvla"], ABLATION_LABELS), ""]
-        if "base" in sec.cells and "mapvla" in sec.cells:
-            b, bs, _ = variant_mean(sec.cells["base"])
-            m, ms, _ = variant_mean(sec.cells["mapvla"])
-            rel = f"{(m - b) / b * 100:+.1f}% relative" if b > 0 else "relative gain undefined at 0% base"
-            md += [
-                f"Gain: **{100 * (m - b):+.1f} points** ({rel}); spread across "
-                f"seeds {pct(bs)} (base) vs {pct(ms)} (MAP-VLA).",
-                "",
-            ]
+        paired_md, paired = paired_rows(sec, [("base", "mapvla")], ABLATION_LABELS)
+        if paired_md:
+            md += [paired_md, ""]
+        data["paired_main"] = paired
         plot_tasks(sec, ["base", "mapvla"], out / "main_per_task.png", ABLATION_LABELS, "success per task")
         md += ["![per task](main_per_task.png)", ""]
         md = blocks.setdefault(2, [])
         md += ["## 2. Ablation", "", _protocol_line(sec), ""]
         md += [summary_table(sec, list(ABLATION), ABLATION_LABELS), ""]
+        ab_md, ab = paired_rows(sec, [("base", v) for v in ABLATION[1:]], ABLATION_LABELS)
+        if ab_md:
+            md += [ab_md, ""]
+        data["paired_ablation"] = ab
         md += [task_table(sec, list(ABLATION), ABLATION_LABELS), ""]
         plot_summary(sec, list(ABLATION), out / "ablation.png", ABLATION_LABELS, "ablation")
         md += ["![ablation](ablation.png)", ""]
@@ -310,7 +424,7 @@ def write_report(
             "|---|---|---|---|---|---|",
         ]
         for v in ABLATION:
-            if v in lat:
+            if v in lat and lat[v]["queries"]:
                 s = lat[v]
                 f = [
                     s["retrieval_ms_median"],
@@ -341,6 +455,25 @@ def write_report(
             ]
             plot_alpha(al, out / "alpha_hist.png")
             md += ["![alpha](alpha_hist.png)", ""]
+        ens = ensemble_stats(sec.episodes)
+        if ens:
+            dec = ens["decisive_gripper_share_median"]
+            md += [
+                f"Ensemble distances over {ens['queries']} MAP-VLA queries: median d_mem {ens['d_mem_median']:.3g}, "
+                f"median d_base {ens['d_base_median']:.3g}; the memory chunk is the closer one to the reference in "
+                f"{100 * ens['memory_closer_fraction']:.1f}% of queries; alpha lies in (0.1, 0.9) in "
+                f"{100 * ens['alpha_between_0.1_and_0.9']:.1f}%. Share of |d_base - d_mem| from the gripper column: "
+                f"median {ens['gripper_share_median']:.2f} over all queries"
+                + (
+                    f", {dec:.2f} over the {ens['decisive_queries']} queries with alpha < 0.1 or > 0.9."
+                    if dec is not None
+                    else "."
+                ),
+                "",
+            ]
+            if plot_ensemble(sec.episodes, out / "ensemble_distances.png"):
+                md += ["![ensemble distances](ensemble_distances.png)", ""]
+        data["ensemble"] = ens
         for v, j in jumps.items():
             if j:
                 md += [
@@ -362,11 +495,17 @@ def write_report(
             b, m = sec.cells.get(f"base@{p}"), sec.cells.get(f"mapvla@{p}")
             if not b or not m:
                 continue
-            bm, bs, _ = variant_mean(b)
-            mm, mstd, _ = variant_mean(m)
+            bm, _, _ = variant_mean(b)
+            mm, _, _ = variant_mean(m)
+            bn, bsucc = sum(c.trials for c in b.values()), sum(c.successes for c in b.values())
+            mn, msucc = sum(c.trials for c in m.values()), sum(c.successes for c in m.values())
             rel = f"{(mm - bm) / bm * 100:+.1f}%" if bm > 0 else "n/a (base 0%)"
-            rows.append(f"| {p} | {pct(bm)} ± {pct(bs)} | {pct(mm)} ± {pct(mstd)} | {100 * (mm - bm):+.1f} | {rel} |")
+            rows.append(f"| {p} | {_rate(bsucc, bn)} | {_rate(msucc, mn)} | {100 * (mm - bm):+.1f} | {rel} |")
         md += ["\n".join(rows), ""]
+        pp_md, pp = paired_rows(sec, [(f"base@{p}", f"mapvla@{p}") for p in PERTURBATIONS])
+        if pp_md:
+            md += [pp_md, ""]
+        data["paired_perturbations"] = pp
         names = [f"{v}@{p}" for p in PERTURBATIONS for v in ("base", "mapvla")]
         plot_summary(sec, names, out / "perturbations.png", title="success under visual perturbations")
         md += ["![perturbations](perturbations.png)", ""]
@@ -379,6 +518,10 @@ def write_report(
         md += ["Base policy trained, and memory built, from only N demonstrations per task.", ""]
         names = [v for v in sorted(sec.cells)]
         md += [summary_table(sec, names), "", task_table(sec, names), ""]
+        fs_md, fs = paired_rows(sec, [("base", v) for v in names if v != "base" and "base" in names], ABLATION_LABELS)
+        if fs_md:
+            md += [fs_md, ""]
+        data["paired_fewshot"] = fs
         plot_summary(sec, names, out / "fewshot.png", title="few-shot")
         md += ["![few-shot](fewshot.png)", ""]
         data["sections"]["fewshot"] = _section_json(sec)
@@ -408,8 +551,10 @@ def _section_json(sec: Section) -> dict:
             "success_mean": mean,
             "success_std_across_seeds": std,
             "per_seed_mean": {str(s): x for s, x in per_seed.items()},
+            "wilson_95": list(wilson(sum(c.successes for c in cells.values()), sum(c.trials for c in cells.values()))),
             "tasks": {
                 str(t): {
+                    "wilson_95": list(wilson(c.successes, c.trials)),
                     "success_mean": c.mean,
                     "success_std_across_seeds": c.std,
                     "trials": c.trials,

@@ -138,10 +138,14 @@ class MemoryAugmentedPolicy:
             out = pol.sample_actions(both, inp.repeat(2), noise.repeat(2, 1, 1), steps).cpu().numpy()
             a_base, a_mem = out[0], out[1]
             chunk, alpha = ensemble(a_mem, a_base, ref, temperature=self.config.temperature)
+            # the distances behind alpha, whole chunk and gripper column alone (the last action dimension):
+            # logged so that the report can show whether alpha moves only when the chunks disagree on the gripper
             info.update(
                 alpha=float(alpha),
                 d_mem=float(np.sum((a_mem - ref) ** 2)),
                 d_base=float(np.sum((a_base - ref) ** 2)),
+                d_mem_gripper=float(np.sum((a_mem[:, -1] - ref[:, -1]) ** 2)),
+                d_base_gripper=float(np.sum((a_base[:, -1] - ref[:, -1]) ** 2)),
             )
         info["policy_ms"] = (time.perf_counter() - t1) * 1e3
         self.last_info = info

@@ -1,0 +1,74 @@
+"""Where and how a result was made: the machine, the code version, one run record.
+
+Every results file (collection manifest, training log, evaluation protocol, benchmark output, report)
+carries a :func:`run_record`, so a figure can be traced to the command, code and machine behind it.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+__all__ = ["machine_description", "code_version", "run_record"]
+
+
+def _accelerator() -> str:
+    # torch is imported only if the caller already did (a benchmark, a trainer): describing the machine
+    # must not cost a torch import in light commands
+    torch = sys.modules.get("torch")
+    if torch is not None and torch.cuda.is_available():
+        return ", GPU " + torch.cuda.get_device_name(0)
+    return ", no GPU" if torch is not None else ""
+
+
+def machine_description() -> str:
+    """One line: CPU model, core count, memory, OS, and the GPU when torch sees one."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    mem = ""
+    try:
+        with open("/proc/meminfo", encoding="utf-8") as f:
+            kb = int(f.readline().split()[1])
+            mem = f", {kb / 2**20:.0f} GiB"
+    except (OSError, ValueError, IndexError):
+        pass
+    return f"{cpu}, {os.cpu_count()} cores{mem}, {platform.system()} {platform.release()}{_accelerator()}"
+
+
+def code_version(root: str | os.PathLike | None = None) -> str:
+    """The git commit of the source tree (``+dirty`` with uncommitted changes), or ``unknown``."""
+    cwd = Path(root) if root is not None else Path(__file__).resolve().parent
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5, cwd=cwd
+        ).stdout.strip()
+        if not head:
+            return "unknown"
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, timeout=5, cwd=cwd
+        ).stdout.strip()
+        return head + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def run_record(command: str | None = None) -> dict:
+    """Command line, UTC time, machine, code version and Python version of this process."""
+    return {
+        "command": command if command is not None else " ".join(["mapvla"] + sys.argv[1:]),
+        "date": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "machine": machine_description(),
+        "code_version": code_version(),
+        "python": platform.python_version(),
+    }

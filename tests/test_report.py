@@ -1,0 +1,83 @@
+"""The report's tables from synthetic episode records: counts, Wilson intervals, paired comparisons, no fake spread."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from mapvla.experiments.report import write_report
+
+
+def _write(folder, records):
+    folder.mkdir(parents=True)
+    with open(folder / "episodes.jsonl", "w", encoding="utf-8") as f:
+        for r in records:
+            f.write(json.dumps(r) + "\n")
+
+
+def _episodes(seeds=(7,)):
+    out = []
+    for seed in seeds:
+        for task in (0, 1):
+            for trial in range(10):
+                for variant, wins in (("base", 5), ("universal", 5), ("task", 6), ("stage", 6), ("mapvla", 8)):
+                    out.append(
+                        dict(variant=variant, task=task, seed=seed, trial=trial, success=trial < wins, partial=True)
+                    )
+    return out
+
+
+def test_one_seed_report_has_intervals_and_a_paired_difference_but_no_spread(tmp_path):
+    _write(tmp_path / "main", _episodes())
+    data = write_report(tmp_path / "report", {"main": tmp_path / "main"}, "pytest")
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert "± 0.0" not in md  # one seed has no spread across seeds
+    assert "50.0% (5/10) [24–76]" in md  # per-task rate, counts, Wilson interval
+    assert "80.0% (16/20)" in md
+    main = data["paired_main"]["mapvla vs base"]
+    assert main["pairs"] == 20 and main["improved"] == 6 and main["worsened"] == 0
+    assert main["difference"] == pytest.approx(0.3)
+    assert main["ci_low"] > 0 and main["mcnemar_p"] == pytest.approx(2 / 2**6)
+    assert "+30.0 pts" in md
+    ab = data["paired_ablation"]
+    assert set(ab) == {"universal vs base", "task vs base", "stage vs base", "mapvla vs base"}
+    assert ab["universal vs base"]["difference"] == 0 and ab["universal vs base"]["mcnemar_p"] == 1.0
+    saved = json.loads((tmp_path / "report" / "experiment.json").read_text())
+    assert saved["sections"]["main"]["variants"]["base"]["tasks"]["0"]["wilson_95"][0] == pytest.approx(
+        0.2366, abs=1e-3
+    )
+
+
+def test_several_seeds_show_the_spread_across_seeds(tmp_path):
+    eps = _episodes(seeds=(7, 8))
+    for e in eps:  # seed 8: the base wins one more per task
+        if e["seed"] == 8 and e["variant"] == "base" and e["trial"] == 5:
+            e["success"] = True
+    _write(tmp_path / "main", eps)
+    data = write_report(tmp_path / "report", {"main": tmp_path / "main"}, "pytest")
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert "± 5.0%" in md  # base per seed: 50% and 60%
+    assert data["paired_main"]["mapvla vs base"]["pairs"] == 40
+
+
+def test_ensemble_distances_reach_the_report(tmp_path):
+    eps = _episodes()
+    for e in eps:
+        if e["variant"] == "mapvla":
+            # two queries: the memory chunk is closer once (by the gripper alone), farther once (by the arm)
+            e.update(
+                alphas=[0.99, 0.3],
+                d_mem=[1.0, 3.0],
+                d_base=[6.0, 2.0],
+                d_mem_gripper=[0.0, 0.5],
+                d_base_gripper=[5.0, 0.5],
+            )
+    _write(tmp_path / "main", eps)
+    data = write_report(tmp_path / "report", {"main": tmp_path / "main"}, "pytest")
+    ens = data["ensemble"]
+    assert ens["queries"] == 40
+    assert ens["memory_closer_fraction"] == pytest.approx(0.5)
+    assert ens["decisive_queries"] == 20 and ens["decisive_gripper_share_median"] == pytest.approx(1.0)
+    assert ens["gripper_share_median"] == pytest.approx(0.5)
+    assert (tmp_path / "report" / "ensemble_distances.png").is_file()

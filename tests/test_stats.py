@@ -1,0 +1,106 @@
+"""Success-rate statistics against brute-force references: Wilson bounds, exact McNemar, the paired bootstrap."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mapvla.eval.stats import compare_variants, mcnemar_exact, paired_bootstrap, wilson
+
+FAST = settings(max_examples=60, deadline=None)
+
+
+@given(n=st.integers(1, 300), data=st.data())
+@FAST
+def test_wilson_bounds_solve_the_score_equation(n, data):
+    k = data.draw(st.integers(0, n))
+    lo, hi = wilson(k, n)
+    p = k / n
+    z = 1.959963984540054
+    assert 0 <= lo <= p <= hi <= 1
+    # each interior bound q solves |p - q| = z * sqrt(q (1 - q) / n)
+    for q in (lo, hi):
+        if 0 < q < 1:
+            assert abs(abs(p - q) - z * math.sqrt(q * (1 - q) / n)) < 1e-9
+    if k == 0:
+        assert lo == 0
+    if k == n:
+        assert hi == 1
+
+
+def test_wilson_known_values_and_errors():
+    lo, hi = wilson(19, 20)
+    assert lo == pytest.approx(0.7639, abs=1e-4) and hi == pytest.approx(0.9911, abs=1e-4)
+    assert wilson(0, 0) == (0.0, 1.0)
+    with pytest.raises(ValueError, match="successes <= n"):
+        wilson(5, 4)
+
+
+@given(b=st.integers(0, 40), c=st.integers(0, 40))
+@FAST
+def test_mcnemar_exact_matches_the_binomial_sum(b, c):
+    n = b + c
+    if n == 0:
+        assert mcnemar_exact(b, c) == 1.0
+        return
+    k = min(b, c)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
+    assert mcnemar_exact(b, c) == pytest.approx(min(1.0, 2 * tail), rel=1e-9)
+    assert mcnemar_exact(b, c) == mcnemar_exact(c, b)
+
+
+def test_mcnemar_large_counts_do_not_overflow():
+    assert 0 < mcnemar_exact(400, 500) < 0.01
+
+
+def test_paired_bootstrap_contains_the_mean_and_shrinks_with_n():
+    rng = np.random.default_rng(0)
+    small = rng.choice([-1, 0, 0, 1, 1], size=40).astype(float)
+    big = rng.choice([-1, 0, 0, 1, 1], size=1000).astype(float)
+    lo_s, hi_s = paired_bootstrap(small, seed=1)
+    lo_b, hi_b = paired_bootstrap(big, seed=1)
+    assert lo_s <= small.mean() <= hi_s and lo_b <= big.mean() <= hi_b
+    assert hi_b - lo_b < hi_s - lo_s
+
+
+def test_paired_bootstrap_stratified_keeps_strata_sizes():
+    # two strata with constant differences: every stratified resample has the same mean
+    d = np.array([1.0] * 10 + [0.0] * 30)
+    s = np.array([0] * 10 + [1] * 30)
+    lo, hi = paired_bootstrap(d, s, resamples=500)
+    assert lo == pytest.approx(0.25) and hi == pytest.approx(0.25)
+    lo_u, hi_u = paired_bootstrap(d, resamples=500)  # unstratified: the mix varies
+    assert hi_u - lo_u > 0.1
+
+
+def test_paired_bootstrap_bad_input():
+    with pytest.raises(ValueError, match="non-empty"):
+        paired_bootstrap(np.zeros(0))
+    with pytest.raises(ValueError, match="strata"):
+        paired_bootstrap(np.zeros(3), np.zeros(2))
+
+
+def _rec(variant, task, trial, seed, success, **kw):
+    return dict(variant=variant, task=task, trial=trial, seed=seed, success=success, **kw)
+
+
+def test_compare_variants_pairs_by_task_init_state_and_seed():
+    eps = []
+    for t in range(2):
+        for i in range(10):
+            eps.append(_rec("base", t, i, 7, i < 5))
+            eps.append(_rec("mapvla", t, i, 7, i < 7))
+    eps.append(_rec("mapvla", 0, 99, 7, True))  # no partner
+    eps.append(_rec("base", 1, 3, 8, True))  # other seed: no partner
+    eps.append(_rec("mapvla", 1, 0, 7, False, error="simulator"))  # a record with an error does not count
+    c = compare_variants(eps, "base", "mapvla", resamples=2000)
+    assert c.pairs == 20 and c.unpaired == 2
+    assert c.improved == 4 and c.worsened == 0
+    assert c.difference == pytest.approx(0.2)
+    assert c.ci_low <= 0.2 <= c.ci_high
+    assert c.mcnemar_p == pytest.approx(2 / 16)
+    assert compare_variants(eps, "base", "nothing") is None
