@@ -51,7 +51,7 @@ from mapvla.offline import (  # noqa: E402
     select_reference,
     stage_agreement,
 )
-from mapvla.online import DEFAULT_RETRIEVAL_FEATURES, Retriever, stage_retrieval_accuracy  # noqa: E402
+from mapvla.online import DEFAULT_RETRIEVAL_FEATURES, Retriever, retrieve, stage_retrieval_accuracy  # noqa: E402
 
 W = 10
 STEPS = 520
@@ -267,6 +267,16 @@ def latency_at(n_demos, demos, labels, probes, features, n_loop, rng):
         loop.append(time.perf_counter() - t0)
         loop_cpu.append(time.thread_time() - c0)
         agree += tuple(answers[k]) == ref
+    # the stateless mapvla.retrieve (a user's first call: it prepares the windows on every call)
+    stateless, stateless_cpu, stateless_agree = [], [], 0
+    for k in pick:
+        win, stage = queries[k]
+        c0 = time.thread_time()
+        t0 = time.perf_counter()
+        got = retrieve(win, demos[:n_demos], labs, stage, features=features)
+        stateless.append(time.perf_counter() - t0)
+        stateless_cpu.append(time.thread_time() - c0)
+        stateless_agree += got == answers[k]
     stats = percentiles_ms(fast)
     cpu_stats = percentiles_ms(fast_cpu)
     loop_stats = percentiles_ms(loop)
@@ -286,6 +296,9 @@ def latency_at(n_demos, demos, labels, probes, features, n_loop, rng):
         "retriever_all_candidates_cpu_time": percentiles_ms(fast_all_cpu),
         "window_matrix": percentiles_ms(matrix),
         "window_matrix_same_answer": same_wm / len(queries),
+        "stateless_retrieve": percentiles_ms(stateless),
+        "stateless_retrieve_cpu_time": percentiles_ms(stateless_cpu),
+        "stateless_retrieve_agrees": f"{stateless_agree}/{len(pick)}",
         "python_loop": loop_stats,
         "python_loop_cpu_time": loop_cpu_stats,
         "python_loop_agrees": f"{agree}/{len(pick)}",
@@ -391,7 +404,10 @@ def main(argv=None) -> int:
     print(f"load average before/after: {load_before[0]:.2f} / {result['load_average_after'][0]:.2f}")
     print()
     print("per query, ms (wall = perf_counter, cpu = thread CPU time); all-cand = no stage restriction;")
-    print("win-matrix = stage-sorted window-matrix product; loop = per-window Python loop; x = loop / Retriever")
+    print(
+        "win-matrix = stage-sorted window-matrix product; stateless = mapvla.retrieve (prepares the windows each call);"
+    )
+    print("loop = per-window Python loop; x = loop / Retriever")
     cols = [
         "features",
         "demos",
@@ -403,13 +419,14 @@ def main(argv=None) -> int:
         "cpu p99",
         "all-cand",
         "win-mat",
+        "stateless",
         "loop wall",
         "loop cpu",
         "x wall",
         "x cpu",
         "<0.216",
     ]
-    widths = [8, 5, 6, 3, 8, 8, 8, 8, 8, 8, 9, 9, 6, 6, 6]
+    widths = [8, 5, 6, 3, 8, 8, 8, 8, 8, 8, 9, 9, 9, 6, 6, 6]
     print(" ".join(f"{c:>{w}s}" for c, w in zip(cols, widths, strict=True)))
     for name, rows in latency.items():
         for n, r in rows.items():
@@ -424,6 +441,7 @@ def main(argv=None) -> int:
                 f"{r['retriever_cpu_time']['p99_ms']:.3f}",
                 f"{r['retriever_all_candidates']['median_ms']:.4f}",
                 f"{r['window_matrix']['median_ms']:.4f}",
+                f"{r['stateless_retrieve']['median_ms']:.2f}",
                 f"{r['python_loop']['median_ms']:.2f}",
                 f"{r['python_loop_cpu_time']['median_ms']:.2f}",
                 f"{r['speedup_vs_loop_median']:.0f}",

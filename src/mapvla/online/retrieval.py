@@ -114,24 +114,43 @@ def retrieve(
     demos, labels = _check_task(demo_states, demo_labels, "retrieve", dim=win.shape[1])
     stage = _check_stage(current_stage, "retrieve")
     w = len(win)
-    q = features.apply(win, "retrieve: window").reshape(-1)
-    blocks, demo_idx, frame_idx = [], [], []
-    for i, d in enumerate(demos):
-        f = features.apply(d, f"retrieve: demo_states[{i}]")
-        blocks.append(f[_window_rows(len(f), w)].reshape(len(f), -1))
-        demo_idx.append(np.full(len(f), i))
-        frame_idx.append(np.arange(len(f)))
-    cand = np.concatenate(blocks)
-    cd = np.concatenate(demo_idx)
-    cj = np.concatenate(frame_idx)
-    cl = np.concatenate(labels)
-    ok = np.flatnonzero(np.abs(cl - stage) <= 1)
+    q = features.apply(win, "retrieve: window")
+    feats = [features.apply(d, f"retrieve: demo_states[{i}]") for i, d in enumerate(demos)]
+    # padded feature rows of all demonstrations, one after another: demo i's frame j ends its window at
+    # row start_i + W - 1 + j, so the window starts at row start_i + j
+    padded = np.concatenate([np.concatenate([np.repeat(f[:1], w - 1, axis=0), f]) for f in feats])
+    lengths = np.array([len(f) for f in feats])
+    starts = np.concatenate([[0], np.cumsum(lengths + w - 1)[:-1]])
+    cand_demo = np.repeat(np.arange(len(feats)), lengths)
+    cand_frame = np.concatenate([np.arange(n) for n in lengths])
+    cand_row = starts[cand_demo] + cand_frame
+    cand_label = np.concatenate(labels)
+    ok = np.flatnonzero(np.abs(cand_label - stage) <= 1)
     if ok.size == 0:
-        ok = np.arange(len(cl))
-    dist = _exact_distances(cand[ok], q)
-    best = int(np.argmin(dist))  # candidates are in (demo, frame) order and argmin keeps the first
-    k = int(ok[best])
-    return RetrievalResult(int(cd[k]), int(cj[k]), int(cl[k]), float(dist[best]))
+        ok = np.arange(len(cand_label))
+    rows = cand_row[ok]
+    # every window distance at once, as Retriever.query does it: |x - q|^2 = |x|^2 + |q|^2 - 2 x.q on
+    # centred rows, the dot products of all windows summed along the diagonals of one (W, rows) product;
+    # then the exact distance from the differences decides among the candidates within a rounding bound
+    mean = padded.mean(axis=0)
+    centred = padded - mean
+    qc = q - mean
+    row_norm = np.einsum("ij,ij->i", centred, centred)
+    win_norm = np.zeros(len(rows))
+    for r in range(w):
+        win_norm += row_norm[rows + r]
+    prod = qc @ centred.T
+    n_pos = len(padded) - w + 1
+    diag = np.ndarray((w, n_pos), dtype=np.float64, buffer=prod, strides=(prod.strides[0] + 8, 8))
+    score = np.add.reduce(diag, axis=0)[rows] - 0.5 * win_norm
+    qflat = qc.reshape(-1)
+    margin = 4.0 * (w * qc.shape[1] + 4) * _EPS * (float(win_norm.max()) + float(qflat @ qflat))
+    close = np.flatnonzero(score >= float(score.max()) - margin)  # ascending: (demo, frame) order
+    windows = padded[rows[close][:, None] + np.arange(w)[None, :]].reshape(len(close), -1)
+    dist = _exact_distances(windows, q.reshape(-1))
+    best = int(np.argmin(dist))  # argmin keeps the first of equal distances: the smallest (demo, frame)
+    k = int(ok[close[best]])
+    return RetrievalResult(int(cand_demo[k]), int(cand_frame[k]), int(cand_label[k]), float(dist[best]))
 
 
 def reference_chunk(actions, start: int, horizon: int) -> np.ndarray:
