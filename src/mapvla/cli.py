@@ -22,6 +22,7 @@ import sys
 from pathlib import Path
 
 from mapvla.config import add_dataclass_args, dataclass_from_args
+from mapvla.shared.errors import UserError
 
 
 def _policy_train_args(p: argparse.ArgumentParser) -> None:
@@ -210,7 +211,12 @@ def main(argv: list[str] | None = None) -> None:
         importlib.import_module(passthrough[argv[0]]).main(argv[1:])
         return
     args = build_parser().parse_args(argv)
-    args.func(args)
+    try:
+        args.func(args)
+    except UserError as e:
+        # a mistake in what was asked for or handed in: one line that names it, no traceback
+        print(f"mapvla {args.command}: error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 if __name__ == "__main__":

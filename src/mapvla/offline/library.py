@@ -18,6 +18,8 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from mapvla.offline.prompts import GRANULARITIES, PromptLayout
+from mapvla.shared.errors import InputError
+from mapvla.shared.schema import TaskIdentity
 
 FORMAT = "mapvla-memory-library"
 FORMAT_VERSION = 1
@@ -25,7 +27,7 @@ ARRAYS = "library.safetensors"
 MANIFEST = "library.json"
 
 
-class LibraryError(ValueError):
+class LibraryError(InputError):
     """A memory library that is missing, corrupt, of another format version, or tuned for another policy."""
 
 
@@ -45,6 +47,7 @@ class TaskMemory:
     task_id: int | None = None
     episode_ids: list[int] = field(default_factory=list)
     true_stages: list[np.ndarray] | None = None  # expert annotations, kept for diagnostics when known
+    scene: str | None = None  # the scene the task plays in (e.g. LIVING_ROOM_SCENE2), when known
 
     def __post_init__(self) -> None:
         n = len(self.states)
@@ -94,8 +97,23 @@ class MemoryLibrary:
     def layout(self, granularity: str) -> PromptLayout:
         return PromptLayout(granularity, tuple(t.num_stages for t in self.tasks))
 
-    def task_position(self, task: str | int) -> int:
-        """Find a task by key, instruction, or benchmark task id."""
+    def task_position(self, task: str | int | TaskIdentity) -> int:
+        """Find a task by what it is (a :class:`~mapvla.shared.schema.TaskIdentity`: its instruction, and its
+        scene where both sides know it), or by key, instruction, or benchmark task id.
+
+        An identity that matches no library task raises :class:`LibraryError` listing the library's tasks:
+        a suite that reorders or changes tasks never silently gets another task's memory."""
+        if isinstance(task, TaskIdentity):
+            for i, t in enumerate(self.tasks):
+                if task.same_task(t.instruction, t.scene):
+                    return i
+            where = f" ({task.suite} task {task.task_id})" if task.suite is not None else ""
+            raise LibraryError(
+                f"no task of the memory library is {task.instruction!r}"
+                + (f" in scene {task.scene}" if task.scene else "")
+                + f"{where}; the library has: "
+                + "; ".join(f"{t.instruction!r}" + (f" ({t.scene})" if t.scene else "") for t in self.tasks)
+            )
         for i, t in enumerate(self.tasks):
             if task in (t.key, t.instruction) or (isinstance(task, int) and t.task_id == task):
                 return i
@@ -144,6 +162,7 @@ class MemoryLibrary:
                     "instruction": t.instruction,
                     "suite": t.suite,
                     "task_id": t.task_id,
+                    "scene": t.scene,
                     "num_demos": t.num_demos,
                     "num_stages": t.num_stages,
                     "reference": t.reference,
@@ -224,6 +243,7 @@ class MemoryLibrary:
                         keyposes=need(f"task{i}.keyposes").numpy(),
                         suite=tm.get("suite"),
                         task_id=tm.get("task_id"),
+                        scene=tm.get("scene"),
                         episode_ids=list(tm.get("episode_ids", [])),
                         true_stages=np.split(true.numpy(), cuts) if true is not None else None,
                     )

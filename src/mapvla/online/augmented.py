@@ -24,7 +24,7 @@ from mapvla.online.ensemble import ensemble
 from mapvla.online.retrieval import DEFAULT_RETRIEVAL_FEATURES, Retriever, pad_window
 from mapvla.policies.base import PrefixEmbedding, VLAPolicy
 from mapvla.shared.features import StateFeatures
-from mapvla.shared.schema import Observation
+from mapvla.shared.schema import Observation, TaskIdentity
 
 MODES = ("base", "universal", "task", "stage", "mapvla")
 
@@ -74,8 +74,10 @@ class MemoryAugmentedPolicy:
         return self.config.mode in ("stage", "mapvla")
 
     # ------------------------------------------------------------------ episode
-    def reset(self, task: str | int | None = None, seed: int = 0) -> None:
-        """Start an episode of ``task`` (key, instruction or benchmark id; may be None for ``base``)."""
+    def reset(self, task: str | int | TaskIdentity | None = None, seed: int = 0) -> None:
+        """Start an episode of ``task``: what the task is (a :class:`~mapvla.shared.schema.TaskIdentity`, as
+        an environment reports it: matched by instruction and scene), or a library key, instruction or
+        benchmark id; may be None for ``base``."""
         self.task_pos = None
         if self.config.mode != "base":
             if task is None:

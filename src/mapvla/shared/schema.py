@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["CAMERAS", "STATE_DIM", "ACTION_DIM", "Observation"]
+__all__ = ["CAMERAS", "STATE_DIM", "ACTION_DIM", "Observation", "TaskIdentity", "normalize_text"]
 
 #: Names of the two cameras every policy in mapvla sees, in a fixed order.
 CAMERAS: tuple[str, ...] = ("agentview", "wrist")
@@ -29,3 +29,29 @@ class Observation:
     instruction: str
     images: dict[str, np.ndarray] | None = None
     raw: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def normalize_text(text: str) -> str:
+    """An instruction as compared across sources: lower case, single spaces, no trailing full stop."""
+    return " ".join(str(text).lower().split()).rstrip(".").strip()
+
+
+@dataclass(frozen=True)
+class TaskIdentity:
+    """What a task *is*, as the environment reports it: the instruction stated by the scene's own task
+    file (not a registry's copy of it) and the scene it is played in.
+
+    ``suite`` and ``task_id`` say where the task was found; they are not its identity (a suite derived from
+    another may reorder or change tasks under the same ids). Two identities name the same task when their
+    normalised instructions agree and, where both know it, their scenes agree.
+    """
+
+    instruction: str
+    scene: str | None = None
+    suite: str | None = None
+    task_id: int | None = None
+
+    def same_task(self, instruction: str, scene: str | None = None) -> bool:
+        if normalize_text(instruction) != normalize_text(self.instruction):
+            return False
+        return scene is None or self.scene is None or scene == self.scene

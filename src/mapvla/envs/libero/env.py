@@ -11,12 +11,14 @@ core, each 128x128 camera image costs tens of milliseconds of software rendering
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from mapvla.envs.base import CAMERAS, STATE_DIM, Observation, StepResult
+from mapvla.shared.schema import TaskIdentity
 
 if TYPE_CHECKING:
     from mapvla.envs.perturbations import Perturbation
@@ -138,6 +140,18 @@ class LiberoConfig:
         return SUITE_MAX_STEPS.get(self.suite, 520)
 
 
+def bddl_instruction(parsed_problem: dict) -> str:
+    """The language instruction a parsed BDDL problem states (LIBERO's parser keeps it as a word list)."""
+    words = parsed_problem.get("language_instruction", "")
+    return " ".join(words) if isinstance(words, (list, tuple)) else str(words)
+
+
+def bddl_scene(bddl_file: str) -> str | None:
+    """The scene of a LIBERO task file, from its name (``KITCHEN_SCENE3_turn_on...bddl`` -> ``KITCHEN_SCENE3``)."""
+    m = re.match(r"^([A-Z]+(?:_[A-Z]+)*_SCENE\d+)", os.path.basename(bddl_file))
+    return m.group(1) if m else None
+
+
 def list_tasks(suite: str = "libero_10") -> list[tuple[str, str]]:
     """``[(task name, language instruction), ...]`` of a suite."""
     bench = _suite(suite)
@@ -178,7 +192,9 @@ class LiberoEnv:
         self.task_id = config.task_id
         task = bench.get_task(config.task_id)
         self.task_name = task.name
-        self.instruction = task.language
+        # the registry's sentence; suites derived from LIBERO (paraphrases, changed tasks) may keep it while
+        # the scene's BDDL file states another one, so the instruction is what the environment parsed
+        self.registry_instruction = task.language
         self.max_steps = config.resolved_max_steps()
         self._init_states = bench.get_task_init_states(config.task_id)
         bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
@@ -188,12 +204,19 @@ class LiberoEnv:
             camera_widths=config.image_size,
             use_camera_obs=False,
         )
+        self.instruction = bddl_instruction(self._env.env.parsed_problem)
+        self.scene = bddl_scene(task.bddl_file)
         self.perturbation = perturbation
         self._rng = np.random.default_rng(0)
         self.raw_obs: dict[str, np.ndarray] = {}
         self._prepare_model()
 
     # ----------------------------------------------------------------- properties
+    @property
+    def identity(self) -> TaskIdentity:
+        """What this task is (its BDDL instruction and scene), for matching it to a memory library's tasks."""
+        return TaskIdentity(self.instruction, self.scene, self.suite, self.task_id)
+
     @property
     def num_init_states(self) -> int:
         return len(self._init_states)
