@@ -9,6 +9,7 @@
     mapvla report --main runs/x/eval/main --out runs/x/report
     mapvla experts --tasks 0 1 2 --trials 50
     mapvla diagnose --library runs/x/memory
+    mapvla serve --policy ... --library ... --port 8000   # openpi's websocket protocol
 
 Configs are dataclasses; every field can be overridden, e.g. ``--train.steps 2000 --policy.width 96``
 (see ``mapvla <command> --help``).
@@ -190,6 +191,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--library", help="memory library: adds its segmentation and retrieval diagnostics")
     s.add_argument("--out", required=True)
     s.set_defaults(func=cmd_report)
+
+    from mapvla.serving import command as serve_command
+
+    s = sub.add_parser("serve", help="serve a policy (with its memory) over openpi's websocket protocol")
+    serve_command.add_arguments(s)
+    s.set_defaults(func=serve_command.run)
 
     s = sub.add_parser("diagnose", help="segmentation agreement and stage-retrieval accuracy of a library")
     s.add_argument("--library", required=True)
