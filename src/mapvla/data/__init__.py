@@ -1,4 +1,4 @@
-"""Demonstrations: the in-memory :class:`Episode`, dataset files (LeRobot v3.0, LIBERO HDF5), collection."""
+"""Demonstrations: the in-memory :class:`Episode` and its file formats (LeRobot v3.0 datasets, LIBERO HDF5)."""
 
 from mapvla.data.episode import Episode, EpisodeError
 from mapvla.data.lerobot import (

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mapvla.envs.base import ACTION_DIM, STATE_DIM
+from mapvla.shared.schema import ACTION_DIM, STATE_DIM
 
 #: A step whose action moves less than this (position and rotation) with an unchanged gripper command, while
 #: the fingers are at rest, is a no-op.
@@ -37,9 +37,10 @@ class EpisodeError(ValueError):
 class Episode:
     """One demonstration: per-frame arrays of equal length ``T``.
 
-    ``states`` is the 8-D robot state (eef position, axis-angle, gripper qpos) observed *before* ``actions``
-    was applied. ``images`` maps camera name (``"agentview"``, ``"wrist"``) to ``(T, H, W, 3)`` uint8, or is
-    ``None`` when the images were not loaded. ``stages`` are the expert's own sub-goal annotations (the
+    ``states`` is the robot state observed *before* ``actions`` was applied: in mapvla's own data the 8-D
+    eef position, axis-angle and gripper qpos with 7-D actions; datasets made elsewhere keep their own sizes.
+    ``images`` maps camera name (``"agentview"``, ``"wrist"``) to ``(T, H, W, 3)`` uint8, or is ``None`` when
+    the images were not loaded. ``stages`` are the expert's own sub-goal annotations (the
     ground truth that segmentation and retrieval are measured against), when the source has them.
     """
 
@@ -61,17 +62,23 @@ class Episode:
     def __len__(self) -> int:
         return int(self.states.shape[0])
 
-    def validate(self, where: str = "episode") -> Episode:
-        """Check shapes and finiteness; raise :class:`EpisodeError` naming the field that is wrong."""
+    def validate(
+        self, where: str = "episode", *, state_dim: int | None = STATE_DIM, action_dim: int | None = ACTION_DIM
+    ) -> Episode:
+        """Check shapes and finiteness; raise :class:`EpisodeError` naming the field that is wrong.
+
+        ``state_dim`` / ``action_dim``: the per-frame sizes required (mapvla's 8 and 7 by default; a dataset's
+        own sizes when it was read from one; ``None``: any size).
+        """
         t = len(self.states) if self.states.ndim >= 1 else -1
-        if self.states.ndim != 2 or self.states.shape[1] != STATE_DIM:
-            raise EpisodeError(f"{where}: states must be (T, {STATE_DIM}), got {self.states.shape}")
-        if self.actions.ndim != 2 or self.actions.shape[1] != ACTION_DIM:
-            raise EpisodeError(f"{where}: actions must be (T, {ACTION_DIM}), got {self.actions.shape}")
+        if self.states.ndim != 2 or (state_dim is not None and self.states.shape[1] != state_dim):
+            raise EpisodeError(f"{where}: states must be (T, {state_dim or 'D'}), got {self.states.shape}")
+        if self.actions.ndim != 2 or (action_dim is not None and self.actions.shape[1] != action_dim):
+            raise EpisodeError(f"{where}: actions must be (T, {action_dim or 'D'}), got {self.actions.shape}")
         if t == 0:
             raise EpisodeError(f"{where}: empty episode (0 frames)")
         checks: list[tuple[str, np.ndarray | None, tuple]] = [
-            ("actions", self.actions, (ACTION_DIM,)),
+            ("actions", self.actions, tuple(self.actions.shape[1:])),
             ("eef_pos", self.eef_pos, (3,)),
             ("eef_quat", self.eef_quat, (4,)),
             ("gripper_qpos", self.gripper_qpos, (2,)),

@@ -1,25 +1,39 @@
 """All training frames of a dataset in memory, with action chunks: what base training and prompt tuning sample.
 
-Images are kept as uint8 at the policy's input size (area-resized once), so 400 demos of ~300 frames with two
+Images are kept as uint8 at the policy's input size (transformed once by the policy's own resize, which the
+caller passes in: the data layer has no image processing of its own), so 400 demos of ~300 frames with two
 64x64 cameras take about 3 GB.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import functools
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
 from mapvla.data.episode import Episode
+from mapvla.shared.schema import CAMERAS
+
+#: ``(T, H, W, 3)`` uint8 -> ``(T, h, w, 3)`` uint8: the image transform of the policy that will see the frames.
+Resize = Callable[[np.ndarray], np.ndarray]
+
+
+def legacy_resize(image_size: int) -> Resize:
+    """What the ``image_size=`` keywords of the loaders mean (kept for callers that pass no ``resize``): the
+    built-in policy's square area resize to ``image_size``, the transform it applies online."""
+    from mapvla.policies.pi0tiny.processing import resize_uint8
+
+    return functools.partial(resize_uint8, size=int(image_size))
 
 
 @dataclass
 class FrameSet:
-    images: dict[str, np.ndarray]  # camera -> (N, S, S, 3) uint8
-    states: np.ndarray  # (N, 8) float32
-    actions: np.ndarray  # (N, 7) float32
+    images: dict[str, np.ndarray]  # camera -> (N, h, w, 3) uint8, as the policy's resize made them
+    states: np.ndarray  # (N, D) float32 (D = 8 in mapvla's own data)
+    actions: np.ndarray  # (N, A) float32 (A = 7)
     episode: np.ndarray  # (N,) int64, position of the frame's episode in ``episode_ids``
     frame: np.ndarray  # (N,) int64, index of the frame within its episode
     task: np.ndarray  # (N,) int64 index into ``instructions``
@@ -57,7 +71,7 @@ class FrameSet:
         return next(iter(self.images.values())).shape[1]
 
     def chunk(self, idx: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
-        """Action chunks ``actions[n : n + H]`` (B, H, 7) within each frame's episode, padded by repeating the
+        """Action chunks ``actions[n : n + H]`` (B, H, A) within each frame's episode, padded by repeating the
         episode's last action, and the mask (B, H) of real actions."""
         idx = np.asarray(idx, dtype=np.int64)
         offs = idx[:, None] + np.arange(horizon)[None, :]
@@ -76,11 +90,23 @@ class FrameSet:
         }
 
     @classmethod
-    def from_episodes(cls, episodes: Sequence[Episode], image_size: int, cameras: Sequence[str]) -> FrameSet:
-        from mapvla.policies.pi0tiny.processing import resize_uint8
-
+    def from_episodes(
+        cls,
+        episodes: Sequence[Episode],
+        image_size: int | None = None,
+        cameras: Sequence[str] = CAMERAS,
+        *,
+        resize: Resize | None = None,
+    ) -> FrameSet:
+        """The frames of episodes loaded with images; each camera's frames go through ``resize`` (the policy's
+        image transform; ``None``: as stored). ``image_size=S`` (kept for existing callers) means
+        :func:`legacy_resize` ``(S)``; giving both is an error."""
         if not episodes:
             raise ValueError("FrameSet.from_episodes: no episodes")
+        if resize is not None and image_size is not None:
+            raise ValueError("FrameSet.from_episodes: pass resize= or image_size=, not both")
+        if image_size is not None:
+            resize = legacy_resize(image_size)
         instructions: list[str] = []
         cols: dict[str, list] = {k: [] for k in ("s", "a", "e", "f", "t", "k")}
         imgs: dict[str, list] = {c: [] for c in cameras}
@@ -102,7 +128,7 @@ class FrameSet:
             for c in cameras:
                 if c not in ep.images:
                     raise ValueError(f"episode {ep.episode_index} has no {c!r} images (has {sorted(ep.images)})")
-                imgs[c].append(resize_uint8(ep.images[c], image_size))
+                imgs[c].append(ep.images[c] if resize is None else resize(ep.images[c]))
         return cls(
             images={c: np.concatenate(v) for c, v in imgs.items()},
             states=np.concatenate(cols["s"]),
