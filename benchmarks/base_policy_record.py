@@ -25,8 +25,8 @@ from pathlib import Path
 def main(argv=None) -> None:
     import numpy as np
 
-    from mapvla.envs.libero.experts.measure import machine_description
     from mapvla.eval.runner import read_episodes, summarize, variant_mean
+    from mapvla.shared.provenance import machine_description
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", required=True, help="training run folder (checkpoint/, log.jsonl)")

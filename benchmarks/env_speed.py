@@ -23,7 +23,7 @@ def main(argv=None) -> None:
     import numpy as np
 
     from mapvla.envs.libero.env import LiberoConfig, LiberoEnv
-    from mapvla.envs.libero.experts.measure import machine_description
+    from mapvla.shared.provenance import machine_description
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", type=int, default=0)

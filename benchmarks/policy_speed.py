@@ -21,9 +21,9 @@ def main(argv=None) -> None:
     import numpy as np
     import torch
 
-    from mapvla.envs.libero.experts.measure import machine_description
     from mapvla.policies.base import PrefixEmbedding
     from mapvla.policies.pi0tiny import Pi0TinyConfig, Pi0TinyPolicy
+    from mapvla.shared.provenance import machine_description
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--threads", type=int, default=1)

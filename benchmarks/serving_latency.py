@@ -194,10 +194,10 @@ def main(argv=None) -> None:
 
     import torch
 
-    from mapvla.envs.libero.experts.measure import code_version, machine_description
     from mapvla.offline.library import MemoryLibrary
     from mapvla.policies import load_policy
     from mapvla.shared.io import write_json
+    from mapvla.shared.provenance import code_version, machine_description
 
     torch.set_num_threads(a.threads)
     policy = load_policy(a.policy, device="cpu")

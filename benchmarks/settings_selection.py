@@ -25,11 +25,11 @@ import numpy as np
 
 def main(argv=None) -> None:
     from mapvla.data.lerobot import open_dataset
-    from mapvla.envs.libero.experts.measure import machine_description
     from mapvla.offline.agreement import evaluate_segmentation_settings
     from mapvla.offline.task_segmentation import segment_task
     from mapvla.online.retrieval import stage_retrieval_accuracy
     from mapvla.shared.features import StateFeatures
+    from mapvla.shared.provenance import machine_description
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True)

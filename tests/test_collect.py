@@ -4,11 +4,17 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
+import signal
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from mapvla.data.collect import (
+from mapvla.cli import main
+from mapvla.data.lerobot import dataset_checksum, open_dataset
+from mapvla.envs.libero.env import SimulatorError
+from mapvla.experts.collect import (
     ATTEMPTS_JSON,
     MANIFEST,
     STAGING,
@@ -17,11 +23,8 @@ from mapvla.data.collect import (
     assemble,
     attempt_seed,
     collect,
-    main,
 )
-from mapvla.data.lerobot import dataset_checksum, open_dataset
-from mapvla.envs.libero.env import SimulatorError
-from mapvla.envs.libero.experts.run import ExpertEpisode
+from mapvla.experts.record import ExpertEpisode
 
 HAVE_LIBERO = importlib.util.find_spec("libero") is not None
 
@@ -42,6 +45,13 @@ class FakeBackend:
         self.expert_name = "FakeExpert"
 
     def run(self, env_seed, rng, action_noise=0.0):
+        # the kill plan travels in the environment: worker processes import this module afresh
+        kills = dict(k.split("=") for k in os.environ.get("FAKE_COLLECT_KILL", "").split(",") if k)
+        if str(env_seed) in kills:
+            mark = Path(os.environ["FAKE_COLLECT_MARKS"]) / str(env_seed)
+            if kills[str(env_seed)] == "always" or not mark.exists():
+                mark.touch()
+                os.kill(os.getpid(), signal.SIGKILL)  # as a hard simulator crash takes its worker down
         FakeBackend.calls.append((self.task, env_seed))
         FakeBackend.noise.append(action_noise)
         what = FakeBackend.plan.get(env_seed, "fail" if self.task == 7 else "ok")
@@ -100,7 +110,7 @@ def config(out, **kw) -> CollectConfig:
         seed=0,
         image_size=16,
         workers=0,
-        backend=BACKEND,
+        task_backend=BACKEND,
         progress=False,
     )
     base.update(kw)
@@ -208,6 +218,32 @@ def test_keep_failed_and_settings_mismatch(tmp_path):
         assemble(tmp_path / "elsewhere")
 
 
+def test_killed_worker_attempt_is_retried_then_recorded_and_collection_goes_on(tmp_path, monkeypatch):
+    s = lambda a: attempt_seed(0, 0, a)  # noqa: E731
+    monkeypatch.setenv("FAKE_COLLECT_KILL", f"{s(1)}=once,{s(2)}=always")
+    monkeypatch.setenv("FAKE_COLLECT_MARKS", str(tmp_path))
+    manifest = collect(config(tmp_path / "ds", tasks=(0,), workers=2, retries=1))
+    attempts = {r["attempt"]: r for r in json.loads((tmp_path / "ds" / ATTEMPTS_JSON).read_text())}
+    assert sorted(attempts) == [0, 1, 2, 3]  # each attempt recorded once
+    assert attempts[1]["staged"] and attempts[1]["success"]  # killed once, then done again
+    assert not attempts[2]["success"] and "failed 2 times, its worker died" in attempts[2]["error"]
+    ds = open_dataset(tmp_path / "ds")
+    assert [ds.meta(i).meta["attempt"] for i in range(len(ds))] == [0, 1, 3]
+    assert manifest["tasks"]["0"]["kept"] == 3
+    # the same dataset as a collection where attempt 2 simply failed (the killed run left nothing behind)
+    monkeypatch.delenv("FAKE_COLLECT_KILL")
+    FakeBackend.plan = {s(2): "crash"}
+    assert collect(config(tmp_path / "ref", tasks=(0,)))["checksum_sha256"] == manifest["checksum_sha256"]
+
+
+def test_unknown_runner_backend_is_refused_first(tmp_path):
+    with pytest.raises(CollectError, match="backend: 'dask' is unknown; allowed: inline, process, ray"):
+        collect(config(tmp_path / "ds", backend="dask", workers=2))
+    with pytest.raises(CollectError, match="retries: -1"):
+        collect(config(tmp_path / "ds", retries=-1))
+    assert not (tmp_path / "ds").exists()
+
+
 def test_cli(tmp_path, capsys):
     out = tmp_path / "cli"
     argv = [
@@ -222,11 +258,13 @@ def test_cli(tmp_path, capsys):
         "--out",
         str(out),
     ]
-    manifest = main([*argv, "--backend", BACKEND, "--no-progress"])
+    main(["collect", *argv, "--task-backend", BACKEND, "--no-progress"])
+    manifest = json.loads((out / "mapvla" / "manifest.json").read_text())
     assert manifest["size"]["episodes"] == 2
     assert "2 episodes" in capsys.readouterr().out
-    assert manifest["command"].startswith("python -m mapvla.data.collect --tasks 0")
-    again = main([*argv, "--backend", BACKEND, "--no-progress", "--assemble-only"])
+    assert manifest["command"].startswith("mapvla collect --tasks 0")
+    main(["collect", *argv, "--task-backend", BACKEND, "--no-progress", "--assemble-only"])
+    again = json.loads((out / "mapvla" / "manifest.json").read_text())
     assert again["checksum_sha256"] == manifest["checksum_sha256"]
 
 

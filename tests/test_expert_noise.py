@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mapvla.envs.libero.experts.run import ActionNoise
+from mapvla.experts import ActionNoise
 
 
 def test_no_noise_when_holding_still_and_never_on_rotation_or_gripper():

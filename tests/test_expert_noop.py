@@ -51,8 +51,7 @@ def test_noop_is_the_conjunction_of_its_three_conditions(arm, grip, prev, motion
 @pytest.mark.skipif(not HAVE_LIBERO, reason="LIBERO is not installed")
 def test_recorded_grasp_keeps_the_frames_in_which_the_fingers_close():
     from mapvla.envs.libero.env import LiberoConfig, LiberoEnv
-    from mapvla.envs.libero.experts.registry import get_expert
-    from mapvla.envs.libero.experts.run import run_expert
+    from mapvla.experts import get_expert, run_expert
 
     env = LiberoEnv(LiberoConfig(task_id=5))
     try:

@@ -69,4 +69,7 @@ def test_python_dash_m_entry_point():
         timeout=120,
     )
     assert r.returncode == 2
-    assert r.stderr.strip() == "error: --policy /nonexistent: not a policy checkpoint folder (no config.json)"
+    assert (
+        r.stderr.strip()
+        == "mapvla serve: error: --policy /nonexistent: not a policy checkpoint folder (no config.json)"
+    )

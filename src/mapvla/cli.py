@@ -52,7 +52,7 @@ def cmd_train(a: argparse.Namespace) -> None:
         "frames": len(frames),
         "tasks": list(tasks),
         "demos_per_task": a.demos_per_task,
-        "command": " ".join(sys.argv),
+        "command": a.command_line,
     }
     train_policy(frames, a.out, pcfg, tcfg, resume=not a.no_resume, extra_info=info)
     print(f"checkpoint: {Path(a.out) / 'checkpoint'}")
@@ -71,7 +71,7 @@ def cmd_build_memory(a: argparse.Namespace) -> None:
     ids = select_episodes(ds, tasks, a.demos_per_task)
     episodes = [ds.episode(i, images=True, image_size=policy.config.image_size) for i in ids]
     lib = build_memory(
-        policy, episodes, a.out, mcfg, extra_settings={"dataset": str(a.data), "command": " ".join(sys.argv)}
+        policy, episodes, a.out, mcfg, extra_settings={"dataset": str(a.data), "command": a.command_line}
     )
     print(
         f"memory library: {a.out} ({len(lib.tasks)} tasks, prompts: "
@@ -84,14 +84,27 @@ def cmd_evaluate(a: argparse.Namespace) -> None:
     from mapvla.eval.runner import Protocol, Variant, evaluate, summarize, variant_mean
 
     proto = dataclass_from_args(Protocol, a, "protocol")
+    if a.server is None and a.policy is None:
+        raise UserError("--policy is required (or --server ws://HOST:PORT to evaluate a running server)")
     variants = []
     for pert in a.perturbations:
         for m in a.modes:
             name = m if pert == "none" else f"{m}@{pert}"
-            variants.append(Variant(name, a.policy, m, None if m == "base" else a.library, pert, a.temperature))
-    if any(v.library is None and v.mode != "base" for v in variants):
-        raise SystemExit("modes other than 'base' need --library")
-    eps = evaluate(variants, proto, a.out, workers=a.workers)
+            if a.server is not None:  # the server holds the policy and its memory
+                variants.append(Variant(name, a.policy or "", m, None, pert, a.temperature, server=a.server))
+            else:
+                variants.append(Variant(name, a.policy, m, None if m == "base" else a.library, pert, a.temperature))
+    if a.server is None and any(v.library is None and v.mode != "base" for v in variants):
+        raise UserError(f"modes {[m for m in a.modes if m != 'base']} need --library (a memory library folder)")
+    eps = evaluate(
+        variants,
+        proto,
+        a.out,
+        workers=a.workers,
+        backend=a.backend,
+        ray_address=a.ray_address,
+        retries=a.retries,
+    )
     for v, cells in summarize(eps).items():
         mean, std, _ = variant_mean(cells)
         n = sum(c.trials for c in cells.values())
@@ -108,7 +121,7 @@ def cmd_report(a: argparse.Namespace) -> None:
 
         diag = library_diagnostics(a.library)
         extra = {"diagnostics": diag, "diagnostics_markdown": diagnostics_markdown(diag)}
-    write_report(a.out, sections, " ".join(["mapvla"] + sys.argv[1:]), extra=extra)
+    write_report(a.out, sections, a.command_line, extra=extra)
     print(f"report: {Path(a.out) / 'report.md'}")
 
 
@@ -117,7 +130,7 @@ def cmd_run(a: argparse.Namespace) -> None:
 
     base = PRESETS[a.preset]
     cfg = dataclass_from_args(RunConfig, a, "run", base)
-    run(cfg, " ".join(["mapvla"] + sys.argv[1:]))
+    run(cfg, a.command_line)
 
 
 def cmd_diagnose(a: argparse.Namespace) -> None:
@@ -127,6 +140,135 @@ def cmd_diagnose(a: argparse.Namespace) -> None:
     print(json.dumps(out, indent=2))
     if a.out:
         Path(a.out).write_text(json.dumps(out, indent=2), encoding="utf-8")
+
+
+def _collect_args(s: argparse.ArgumentParser) -> None:
+    from mapvla.data.lerobot import VideoConfig
+    from mapvla.experts.collect import CollectConfig
+    from mapvla.shared.schema import CAMERAS
+
+    s.add_argument("--tasks", type=int, nargs="+", required=True)
+    s.add_argument("--demos-per-task", type=int, default=40)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--suite", default="libero_10")
+    s.add_argument("--image-size", type=int, default=128)
+    s.add_argument("--cameras", nargs="+", default=list(CAMERAS))
+    s.add_argument("--workers", type=int, default=2, help="worker processes (0: run in this process)")
+    s.add_argument("--max-attempts", type=int, default=None, help="per task (default 2 * demos + 10)")
+    s.add_argument("--give-up-after", type=int, default=20)
+    s.add_argument("--max-steps", type=int, default=None, help="expert step cap (default: the suite's)")
+    s.add_argument(
+        "--action-noise",
+        type=float,
+        default=CollectConfig.action_noise,
+        help="std of the perturbation of executed position actions (recorded actions stay the expert's); 0: off",
+    )
+    s.add_argument("--keep-failed", action="store_true", help="also keep unsuccessful episodes")
+    s.add_argument("--no-sim-states", action="store_true", help="do not save per-frame simulator states")
+    s.add_argument("--crf", type=int, default=VideoConfig.crf)
+    s.add_argument("--gop", type=int, default=VideoConfig.gop)
+    s.add_argument("--assemble-only", action="store_true", help="rebuild the dataset from the staged episodes")
+    s.add_argument("--clean-staging", action="store_true", help="delete the staging folder after assembly")
+    s.add_argument("--out", required=True)
+    s.add_argument("--no-progress", action="store_true")
+    s.add_argument(
+        "--backend",
+        choices=["inline", "process", "ray"],
+        default=CollectConfig.backend,
+        help="where the workers run (default: process)",
+    )
+    s.add_argument(
+        "--ray.address", "--ray-address", dest="ray_address", default=None, help="backend ray: a cluster address"
+    )
+    s.add_argument(
+        "--retries", type=int, default=CollectConfig.retries, help="extra runs of an attempt whose worker died"
+    )
+    s.add_argument("--task-backend", default=CollectConfig.task_backend, help="module:Class running one task (tests)")
+
+
+def cmd_collect(a: argparse.Namespace) -> None:
+    import shutil
+    import time
+    from dataclasses import replace
+
+    from mapvla.data.lerobot import VideoConfig
+    from mapvla.experts.collect import STAGING, CollectConfig, assemble, collect
+
+    config = CollectConfig(
+        out=a.out,
+        tasks=tuple(a.tasks),
+        demos_per_task=a.demos_per_task,
+        seed=a.seed,
+        suite=a.suite,
+        image_size=a.image_size,
+        cameras=tuple(a.cameras),
+        workers=a.workers,
+        max_attempts=a.max_attempts,
+        give_up_after=a.give_up_after,
+        max_steps=a.max_steps,
+        action_noise=a.action_noise,
+        keep_failed=a.keep_failed,
+        sim_states=not a.no_sim_states,
+        video=replace(VideoConfig(), crf=a.crf, gop=a.gop),
+        progress=not a.no_progress,
+        task_backend=a.task_backend,
+        backend=a.backend,
+        ray_address=a.ray_address,
+        retries=a.retries,
+        command=a.command_line,
+    )
+    t0 = time.time()
+    manifest = assemble(a.out, config=config) if a.assemble_only else collect(config)
+    if a.clean_staging:
+        shutil.rmtree(Path(a.out) / STAGING, ignore_errors=True)
+    size = manifest["size"]
+    print(
+        f"{a.out}: {size['episodes']} episodes, {size['frames']} frames, {size['bytes'] / 2**20:.1f} MiB "
+        f"({size['bytes_per_frame']} bytes/frame); attempts {manifest['attempts']}, success rate "
+        f"{manifest['attempt_success_rate']}; {time.time() - t0:.0f} s; PSNR {manifest['psnr_db']}",
+        flush=True,
+    )
+    for t, s in manifest["tasks"].items():
+        print(f"  task {t}: kept {s['kept']}/{s['target']}, attempts {s['attempts']}, successes {s['successes']}")
+
+
+def _experts_args(s: argparse.ArgumentParser) -> None:
+    s.add_argument("--suite", default="libero_10")
+    s.add_argument("--tasks", type=int, nargs="+", required=True, help="task ids whose expert is measured")
+    s.add_argument("--trials", type=int, default=50, help="init states 0..trials-1 of each task")
+    s.add_argument("--seed", type=int, default=0, help="seed of the fixture placements and the expert's motion")
+    s.add_argument("--out", default="results/experts.json", help="results file (figures are merged into it)")
+
+
+def cmd_experts(a: argparse.Namespace) -> None:
+    from mapvla.experts.measure import measure_experts
+
+    measure_experts(a.suite, a.tasks, a.trials, a.seed, a.out, a.command_line)
+
+
+def _convert_hdf5_args(s: argparse.ArgumentParser) -> None:
+    s.add_argument("files", nargs="+", help="LIBERO *_demo.hdf5 files (one task each)")
+    s.add_argument("--out", required=True, help="dataset folder to write")
+    s.add_argument("--suite", default=None, help="suite the files belong to (default: from the file names)")
+    s.add_argument("--task-ids", type=int, nargs="*", default=None, help="task id of each file, in order")
+    s.add_argument("--drop-noops", action="store_true", help="drop no-op steps (the OpenVLA rule for human demos)")
+    s.add_argument("--align", default="shift", choices=["shift", "none"], help="state/action alignment of the files")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing dataset folder")
+
+
+def cmd_convert_hdf5(a: argparse.Namespace) -> None:
+    from mapvla.data.hdf5 import convert_libero_hdf5
+
+    summary = convert_libero_hdf5(
+        a.files,
+        a.out,
+        suite=a.suite,
+        task_ids=a.task_ids,
+        align=a.align,
+        drop_noops=a.drop_noops,
+        overwrite=a.overwrite,
+    )
+    print(json.dumps(summary, indent=2))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -142,9 +284,17 @@ def build_parser() -> argparse.ArgumentParser:
     add_dataclass_args(s, RunConfig, "run")
     s.set_defaults(func=cmd_run)
 
-    sub.add_parser("collect", help="collect expert demonstrations (see mapvla collect --help)", add_help=False)
-    sub.add_parser("experts", help="measure the scripted experts over the evaluation init states", add_help=False)
-    sub.add_parser("convert-hdf5", help="convert LIBERO HDF5 demo files to a LeRobot v3.0 dataset", add_help=False)
+    s = sub.add_parser("collect", help="collect scripted-expert demonstrations on LIBERO (parallel, resumable)")
+    _collect_args(s)
+    s.set_defaults(func=cmd_collect)
+
+    s = sub.add_parser("experts", help="measure the scripted experts over the evaluation init states")
+    _experts_args(s)
+    s.set_defaults(func=cmd_experts)
+
+    s = sub.add_parser("convert-hdf5", help="convert LIBERO HDF5 demo files to a LeRobot v3.0 dataset")
+    _convert_hdf5_args(s)
+    s.set_defaults(func=cmd_convert_hdf5)
 
     s = sub.add_parser("train", help="train the built-in pi0-style base policy on a dataset")
     s.add_argument("--data", required=True, help="LeRobot v3.0 dataset folder")
@@ -167,7 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_build_memory)
 
     s = sub.add_parser("evaluate", help="evaluate policy variants on a suite (parallel, resumable)")
-    s.add_argument("--policy", required=True)
+    s.add_argument("--policy", help="policy checkpoint folder (or a LeRobot pretrained folder)")
     s.add_argument("--library", default=None)
     s.add_argument(
         "--modes",
@@ -177,7 +327,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--perturbations", nargs="+", default=["none"])
     s.add_argument("--temperature", type=float, default=1.0)
-    s.add_argument("--workers", type=int, default=2)
+    s.add_argument("--workers", type=int, default=2, help="parallel workers, one CPU thread each (0: in this process)")
+    s.add_argument("--backend", choices=["process", "inline", "ray"], default="process", help="where workers run")
+    s.add_argument(
+        "--ray.address", "--ray-address", dest="ray_address", default=None, help="existing Ray cluster (default: local)"
+    )
+    s.add_argument(
+        "--retries", type=int, default=2, help="reruns of an episode whose worker died (then an error record)"
+    )
+    s.add_argument("--server", default=None, help="ws://HOST:PORT of a mapvla serve: evaluate through the socket")
     s.add_argument("--out", required=True, help="evaluation folder (episodes.jsonl is appended to)")
     from mapvla.eval.runner import Protocol
 
@@ -207,17 +365,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
-    passthrough = {
-        "collect": "mapvla.data.collect",
-        "experts": "mapvla.envs.libero.experts.measure",
-        "convert-hdf5": "mapvla.data.hdf5",
-    }
-    if argv and argv[0] in passthrough:
-        import importlib
-
-        importlib.import_module(passthrough[argv[0]]).main(argv[1:])
-        return
     args = build_parser().parse_args(argv)
+    args.command_line = " ".join(["mapvla", *argv])  # recorded in what the command writes (its provenance)
     try:
         args.func(args)
     except UserError as e:

@@ -290,29 +290,9 @@ def convert_libero_hdf5(
         return w.close()
 
 
-def main(argv: list[str] | None = None) -> None:
-    import argparse
+if __name__ == "__main__":  # python -m mapvla.data.hdf5 ... is mapvla convert-hdf5 ...
+    import sys
 
-    p = argparse.ArgumentParser(description="Convert LIBERO HDF5 demo files into a mapvla LeRobot v3.0 dataset.")
-    p.add_argument("files", nargs="+")
-    p.add_argument("--out", required=True)
-    p.add_argument("--suite", default=None)
-    p.add_argument("--task-ids", type=int, nargs="*", default=None)
-    p.add_argument("--drop-noops", action="store_true")
-    p.add_argument("--align", default="shift", choices=["shift", "none"])
-    p.add_argument("--overwrite", action="store_true")
-    a = p.parse_args(argv)
-    summary = convert_libero_hdf5(
-        a.files,
-        a.out,
-        suite=a.suite,
-        task_ids=a.task_ids,
-        align=a.align,
-        drop_noops=a.drop_noops,
-        overwrite=a.overwrite,
-    )
-    print(json.dumps(summary, indent=2))
+    from mapvla.cli import main
 
-
-if __name__ == "__main__":
-    main()
+    main(["convert-hdf5", *sys.argv[1:]])

@@ -1,31 +1,74 @@
 """Parallel, resumable evaluation of policy variants on a benchmark suite.
 
 Every episode is one unit ``(variant, task, seed, trial)``; trial ``i`` starts from the suite's evaluation
-init state ``i``. Units are grouped into small packages of one task (so a worker builds each simulator
-once) and handed to worker processes as they free up. Each finished episode is appended to
-``episodes.jsonl`` at once; a re-run skips the units already there, so a killed evaluation resumes where it
-stopped.
+init state ``i`` (the protocol chooses which: ``trials`` of them from ``first_trial`` on, or an explicit list
+``init_states``). The units run on :mod:`mapvla.jobs` (backends ``inline``, ``process``, ``ray``): each
+worker keeps a simulator per task and the loaded policies and libraries from one episode to the next, each
+finished episode is appended to ``episodes.jsonl`` at once, and a re-run skips the episodes already there,
+so a killed evaluation resumes where it stopped, on any backend. A worker that dies during an episode gets
+that episode run again (``retries`` times), then an error record (``success: false``, ``error`` set) stands
+in for it and the other episodes go on.
+
+Everything a user can get wrong is checked before any worker starts (:func:`check_evaluation`), and an
+evaluation folder remembers its protocol (``protocol.json``): a folder holding episodes of another suite,
+replan interval, step limit, image size, wait steps, or another definition of a variant of the same name is
+refused, never silently reused.
 """
 
 from __future__ import annotations
 
+import contextlib
+import importlib.util
+import io
 import json
-import multiprocessing as mp
 import os
-import queue as queue_mod
 import time
-import traceback
-from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass, field
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, replace
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
+
+from mapvla.jobs.runner import read_jsonl
+from mapvla.shared.errors import InputError
+from mapvla.shared.io import write_json
+
+__all__ = [
+    "Cell",
+    "EvaluationError",
+    "EvalJob",
+    "Protocol",
+    "Unit",
+    "Variant",
+    "check_evaluation",
+    "evaluate",
+    "plan_units",
+    "protocol_identity",
+    "read_episodes",
+    "suite_init_states",
+    "summarize",
+    "variant_mean",
+]
+
+EPISODES = "episodes.jsonl"
+PROTOCOL = "protocol.json"
+#: Protocol fields that change the outcome of an episode: a folder's episodes are only extended with equal ones.
+IDENTITY_FIELDS = ("suite", "replan", "max_steps", "image_size", "num_wait_steps")
+
+
+class EvaluationError(InputError):
+    """An evaluation asked for something impossible (its message names the field, the value, what is allowed)."""
 
 
 @dataclass(frozen=True)
 class Variant:
-    """One evaluated configuration: a policy, optionally a memory library, a mode and a perturbation."""
+    """One evaluated configuration: a policy, optionally a memory library, a mode and a perturbation.
+
+    ``server``: a ``ws://`` (or ``wss://``) URL of a policy server (``mapvla.serving``); the workers then send
+    observations to it (:class:`mapvla.serving.client.RemoteAgent`) instead of loading ``policy`` and
+    ``library``, which the server holds (its mode is the server's; ``mode`` names it in the records)."""
 
     name: str
     policy: str
@@ -33,23 +76,37 @@ class Variant:
     library: str | None = None
     perturbation: str = "none"
     temperature: float = 1.0
+    server: str | None = None
 
 
 @dataclass(frozen=True)
 class Protocol:
     suite: str = "libero_10"
     tasks: tuple[int, ...] = tuple(range(10))
-    trials: int = 10  # trials per task and seed: init states 0..trials-1
+    trials: int = 10  # trials per task and seed: init states first_trial..first_trial+trials-1
     seeds: tuple[int, ...] = (7, 8, 9)
     replan: int = 5
     max_steps: int | None = None  # None: the suite's limit (520 for libero_10)
     image_size: int = 128
     num_wait_steps: int = 10
+    first_trial: int = 0  # the first init state of the range (run any slice: 10..19 is first_trial=10, trials=10)
+    init_states: tuple[int, ...] = ()  # an explicit list of init states; when given, trials and first_trial are unused
+
+    def trial_ids(self) -> list[int]:
+        """The init states each task and seed runs, in order."""
+        if self.init_states:
+            return [int(i) for i in self.init_states]
+        return list(range(self.first_trial, self.first_trial + self.trials))
 
     def describe(self) -> str:
+        ids = self.trial_ids()
+        if self.init_states:
+            which = f"init states {ids}"
+        else:
+            which = f"init states {ids[0]}..{ids[-1]}" if ids else "no init states"
         return (
-            f"{self.suite}, tasks {list(self.tasks)}, {self.trials} trials per task and seed (init states "
-            f"0..{self.trials - 1}), seeds {list(self.seeds)}, replan every {self.replan} steps, "
+            f"{self.suite}, tasks {list(self.tasks)}, {len(ids)} trials per task and seed ({which}), "
+            f"seeds {list(self.seeds)}, replan every {self.replan} steps, "
             f"max steps {self.max_steps or 'suite default'}, {self.num_wait_steps} wait steps, "
             f"{self.image_size}px renders"
         )
@@ -66,19 +123,15 @@ class Unit:
     def key(self) -> str:
         return f"{self.variant}|{self.task}|{self.seed}|{self.trial}"
 
+    @property
+    def group(self) -> int:
+        """Episodes of one task share a worker's simulator."""
+        return self.task
+
 
 def read_episodes(path: str | os.PathLike) -> list[dict]:
     """The episodes recorded so far (a torn last line from a kill is ignored)."""
-    p = Path(path)
-    if not p.exists():
-        return []
-    out = []
-    for line in p.read_text(encoding="utf-8").splitlines():
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return out
+    return read_jsonl(path)
 
 
 def plan_units(variants: Sequence[Variant], protocol: Protocol) -> list[Unit]:
@@ -87,188 +140,399 @@ def plan_units(variants: Sequence[Variant], protocol: Protocol) -> list[Unit]:
         for v in variants
         for t in protocol.tasks
         for s in protocol.seeds
-        for i in range(protocol.trials)
+        for i in protocol.trial_ids()
     ]
 
 
-def _packages(units: list[Unit], size: int) -> list[list[Unit]]:
-    by: dict[tuple, list[Unit]] = {}
-    for u in units:
-        by.setdefault((u.task, u.variant, u.seed), []).append(u)
-    pk = []
-    for key in sorted(by):
-        us = by[key]
-        pk += [us[i : i + size] for i in range(0, len(us), size)]
-    # interleave tasks so that all workers stay busy until the end, while each package keeps one task
-    pk.sort(key=lambda p: (p[0].trial, p[0].task))
-    return pk
+# ------------------------------------------------------------------------------------------- checks
+@lru_cache(maxsize=8)
+def suite_init_states(suite: str) -> tuple[int, ...]:
+    """The number of evaluation init states of each task of a LIBERO suite (index = task id)."""
+    from mapvla.envs.libero.env import ensure_libero
+
+    benchmark, _, _ = ensure_libero()
+    suites = benchmark.get_benchmark_dict()
+    if suite not in suites:
+        raise EvaluationError(f"protocol.suite: {suite!r} is not a LIBERO suite; allowed: {', '.join(sorted(suites))}")
+    with contextlib.redirect_stdout(io.StringIO()):  # LIBERO prints the task order
+        bench = suites[suite]()
+    return tuple(len(bench.get_task_init_states(i)) for i in range(bench.n_tasks))
 
 
+def protocol_identity(protocol: Protocol | dict) -> dict:
+    """The fields of a protocol that change an episode's outcome (``max_steps`` resolved to the suite's)."""
+    from mapvla.envs.libero.env import SUITE_MAX_STEPS
+
+    p = asdict(protocol) if isinstance(protocol, Protocol) else dict(protocol)
+    ident = {k: p.get(k, getattr(Protocol, k)) for k in IDENTITY_FIELDS}
+    if ident["max_steps"] is None:
+        ident["max_steps"] = SUITE_MAX_STEPS.get(ident["suite"], 520)
+    return ident
+
+
+def _variant_identity(v: dict) -> dict:
+    d = {k: v.get(k, getattr(Variant, k, None)) for k in ("policy", "mode", "library", "perturbation", "temperature")}
+    d["server"] = v.get("server")
+    for k in ("policy", "library"):
+        if d[k]:
+            d[k] = os.path.abspath(d[k])
+    return d
+
+
+def check_evaluation(
+    variants: Sequence[Variant],
+    protocol: Protocol,
+    out_dir: str | os.PathLike | None = None,
+    init_states: Sequence[int] | None = None,
+) -> None:
+    """Raise :class:`EvaluationError` (one line: field, value, allowed range) for the first mistake found.
+
+    ``init_states``: the number of init states of each task of the suite (default: read from LIBERO)."""
+    from mapvla.envs.perturbations import get_perturbation
+    from mapvla.online.augmented import MODES
+
+    if not variants:
+        raise EvaluationError("variants: none given; evaluate needs at least one")
+    names = [v.name for v in variants]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise EvaluationError(f"variant names must be unique; repeated: {dup}")
+    p = protocol
+    if not p.tasks:
+        raise EvaluationError("protocol.tasks: empty; give at least one task id")
+    if len(set(p.tasks)) != len(p.tasks):
+        raise EvaluationError(f"protocol.tasks: {list(p.tasks)} repeats a task")
+    if not p.seeds:
+        raise EvaluationError("protocol.seeds: empty; give at least one seed")
+    if len(set(p.seeds)) != len(p.seeds):
+        raise EvaluationError(f"protocol.seeds: {list(p.seeds)} repeats a seed")
+    if p.init_states:
+        if len(set(p.init_states)) != len(p.init_states):
+            raise EvaluationError(f"protocol.init_states: {list(p.init_states)} repeats an init state")
+        if min(p.init_states) < 0:
+            raise EvaluationError(f"protocol.init_states: {list(p.init_states)}; init states are >= 0")
+    else:
+        if p.trials < 1:
+            raise EvaluationError(f"protocol.trials: {p.trials}; must be >= 1")
+        if p.first_trial < 0:
+            raise EvaluationError(f"protocol.first_trial: {p.first_trial}; must be >= 0")
+    if p.replan < 1:
+        raise EvaluationError(f"protocol.replan: {p.replan}; must be >= 1")
+    if p.max_steps is not None and p.max_steps < 1:
+        raise EvaluationError(f"protocol.max_steps: {p.max_steps}; must be >= 1 (or None: the suite's limit)")
+    if p.image_size < 8:
+        raise EvaluationError(f"protocol.image_size: {p.image_size}; must be >= 8")
+    if p.num_wait_steps < 0:
+        raise EvaluationError(f"protocol.num_wait_steps: {p.num_wait_steps}; must be >= 0")
+
+    for v in variants:
+        where = f"variant {v.name!r}"
+        if v.mode not in MODES:
+            raise EvaluationError(f"{where}: mode {v.mode!r} is unknown; allowed: {', '.join(MODES)}")
+        if not v.temperature > 0:
+            raise EvaluationError(f"{where}: temperature {v.temperature}; must be > 0")
+        try:
+            get_perturbation(v.perturbation)
+        except ValueError as e:
+            raise EvaluationError(f"{where}: {e}") from None
+        if v.server is not None:
+            if not str(v.server).startswith(("ws://", "wss://")):
+                raise EvaluationError(f"{where}: server {v.server!r}; must be a ws:// or wss:// URL")
+            if importlib.util.find_spec("mapvla.serving.client") is None:
+                raise EvaluationError(f"{where}: server {v.server!r} needs mapvla.serving.client, not installed here")
+            continue  # the server holds the policy and the library
+        if not Path(v.policy).exists():
+            raise EvaluationError(f"{where}: policy checkpoint {v.policy} does not exist")
+        if v.mode != "base" and v.library is None:
+            raise EvaluationError(f"{where}: mode {v.mode!r} needs a memory library (library is None)")
+        if v.library is not None and not Path(v.library).exists():
+            raise EvaluationError(f"{where}: memory library {v.library} does not exist")
+
+    counts = tuple(init_states) if init_states is not None else suite_init_states(p.suite)
+    for t in p.tasks:
+        if not 0 <= t < len(counts):
+            raise EvaluationError(f"protocol.tasks: task {t} is out of range for {p.suite} (0..{len(counts) - 1})")
+    ids = p.trial_ids()
+    for t in p.tasks:
+        if max(ids) >= counts[t]:
+            field_name = "init_states" if p.init_states else "trials"
+            value = list(p.init_states) if p.init_states else f"{p.trials} from first_trial {p.first_trial}"
+            raise EvaluationError(
+                f"protocol.{field_name}: {value} reaches init state {max(ids)}, but {p.suite} task {t} has "
+                f"{counts[t]} init states (0..{counts[t] - 1})"
+            )
+
+    _check_libraries(variants, p)
+    if out_dir is not None:
+        _check_folder(Path(out_dir), variants, p)
+
+
+def _check_libraries(variants: Sequence[Variant], protocol: Protocol) -> None:
+    """Every requested task must be in the library of every variant that retrieves from one."""
+    from mapvla.offline.library import MemoryLibrary
+
+    seen: dict[str, MemoryLibrary] = {}
+    identities = None
+    for v in variants:
+        if v.server is not None or v.library is None or v.mode == "base":
+            continue
+        if v.library not in seen:
+            try:
+                seen[v.library] = MemoryLibrary.load(v.library)
+            except ValueError as e:
+                raise EvaluationError(f"variant {v.name!r}: {e}") from None
+        lib = seen[v.library]
+        if identities is None:
+            from mapvla.envs.libero.env import suite_identities
+
+            identities = suite_identities(protocol.suite)
+        for t in protocol.tasks:
+            # by what the task is (its BDDL instruction and scene), as the workers will look it up: a suite
+            # that reorders or changes tasks never gets another task's memory
+            try:
+                lib.task_position(identities[t])
+            except ValueError as e:
+                raise EvaluationError(
+                    f"protocol.tasks: task {t} of {protocol.suite}, variant {v.name!r}: {e}"
+                ) from None
+
+
+def _check_folder(out: Path, variants: Sequence[Variant], protocol: Protocol) -> None:
+    """Refuse a folder whose episodes were produced under another protocol or variant definition."""
+    if not read_episodes(out / EPISODES):
+        return
+    ppath = out / PROTOCOL
+    if not ppath.exists():
+        raise EvaluationError(
+            f"{out}: holds {EPISODES} but no {PROTOCOL}, so its protocol is unknown; evaluate into another folder"
+        )
+    try:
+        stored = json.loads(ppath.read_text(encoding="utf-8"))
+        stored_ident = stored.get("identity") or protocol_identity(stored["protocol"])
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise EvaluationError(f"{ppath}: unreadable ({e}); evaluate into another folder") from None
+    now = protocol_identity(protocol)
+    for k in IDENTITY_FIELDS:
+        if stored_ident.get(k) != now[k]:
+            raise EvaluationError(
+                f"{out}: holds episodes of another protocol (protocol.{k}: stored {stored_ident.get(k)!r}, "
+                f"now {now[k]!r}); use the stored value to resume, or evaluate into another folder"
+            )
+    old = {v["name"]: _variant_identity(v) for v in stored.get("variants", [])}
+    for v in variants:
+        if v.name in old:
+            mine = _variant_identity(asdict(v))
+            for k, a in old[v.name].items():
+                if mine[k] != a:
+                    raise EvaluationError(
+                        f"{out}: variant {v.name!r} was evaluated there with another {k} (stored {a!r}, now "
+                        f"{mine[k]!r}); give this variant another name, or evaluate into another folder"
+                    )
+
+
+def _write_protocol(out: Path, variants: Sequence[Variant], protocol: Protocol) -> None:
+    """``protocol.json``: the latest request, the folder's identity, and every variant ever evaluated there."""
+    ppath = out / PROTOCOL
+    merged: dict[str, dict] = {}
+    if ppath.exists() and read_episodes(out / EPISODES):
+        with contextlib.suppress(json.JSONDecodeError, KeyError, TypeError):
+            merged = {v["name"]: v for v in json.loads(ppath.read_text(encoding="utf-8")).get("variants", [])}
+    for v in variants:
+        merged[v.name] = asdict(v)
+    write_json(
+        ppath,
+        {"protocol": asdict(protocol), "identity": protocol_identity(protocol), "variants": list(merged.values())},
+    )
+
+
+# ------------------------------------------------------------------------------------------- the job
+@dataclass(frozen=True)
+class EvalJob:
+    """The evaluation as a :class:`mapvla.jobs.Job`: its workers run episodes of these variants."""
+
+    variants: tuple[Variant, ...]
+    protocol: Protocol
+    envs_per_worker: int = 1  # simulators kept alive per worker (about 2.4 GB each on LIBERO)
+
+    def open(self) -> EvalWorker:
+        return EvalWorker(self)
+
+    def assets(self) -> dict[str, str]:
+        out = {}
+        for v in self.variants:
+            if v.server is None:
+                out[f"policy:{v.policy}"] = v.policy
+                if v.library is not None:
+                    out[f"library:{v.library}"] = v.library
+        return out
+
+    def with_assets(self, paths: dict[str, str]) -> EvalJob:
+        vs = []
+        for v in self.variants:
+            if v.server is None:
+                lib = paths[f"library:{v.library}"] if v.library is not None else None
+                v = replace(v, policy=paths[f"policy:{v.policy}"], library=lib)
+            vs.append(v)
+        return replace(self, variants=tuple(vs))
+
+    def error_record(self, unit: Unit, message: str) -> dict:
+        from mapvla.eval.rollout import EpisodeResult
+
+        rec = {"variant": unit.variant, "task": unit.task, "seed": unit.seed, "trial": unit.trial, "time": time.time()}
+        rec.update(EpisodeResult(success=False, steps=0, partial=False, goals_reached=[], queries=0).to_dict())
+        rec["error"] = message
+        return rec
+
+    def record_key(self, record) -> str | None:
+        if "variant" not in record:
+            return None
+        return Unit(record["variant"], record["task"], record["seed"], record["trial"]).key
+
+    def describe(self, record) -> str:
+        what = "error" if record.get("steps") == 0 and record.get("error") else ("ok" if record["success"] else "fail")
+        return f"{record['variant']} t{record['task']} {what}"
+
+
+class EvalWorker:
+    """A worker's state: simulators by task (least recently used closed first), policies, libraries."""
+
+    def __init__(self, job: EvalJob):
+        self.job = job
+        self.variants = {v.name: v for v in job.variants}
+        self.envs: OrderedDict[int, object] = OrderedDict()
+        self.policies: dict[str, object] = {}
+        self.libraries: dict[str, object] = {}
+        self.remote: dict[str, object] = {}
+
+    def _env(self, task: int):
+        from mapvla.envs.libero.env import LiberoConfig, LiberoEnv
+
+        if task in self.envs:
+            self.envs.move_to_end(task)
+            return self.envs[task]
+        while self.envs and len(self.envs) >= max(1, self.job.envs_per_worker):
+            _, old = self.envs.popitem(last=False)
+            with contextlib.suppress(Exception):
+                old.close()
+        p = self.job.protocol
+        cfg = LiberoConfig(
+            suite=p.suite, task_id=task, image_size=p.image_size, max_steps=p.max_steps, num_wait_steps=p.num_wait_steps
+        )
+        self.envs[task] = env = LiberoEnv(cfg)
+        return env
+
+    def _agent(self, v: Variant):
+        if v.server is not None:
+            if v.name not in self.remote:
+                try:
+                    from mapvla.serving.client import RemoteAgent
+                except ImportError as e:
+                    raise EvaluationError(f"variant {v.name!r}: a server needs mapvla.serving.client ({e})") from e
+                agent = RemoteAgent(v.server)
+                if agent.mode is not None and agent.mode != v.mode:
+                    raise EvaluationError(
+                        f"variant {v.name!r}: server {v.server} runs mode {agent.mode!r}, not {v.mode!r}"
+                    )
+                self.remote[v.name] = agent
+            return self.remote[v.name], True
+        from mapvla.offline.library import MemoryLibrary
+        from mapvla.online.augmented import AugmentConfig, MemoryAugmentedPolicy
+        from mapvla.policies import load_policy
+
+        if v.policy not in self.policies:
+            self.policies[v.policy] = load_policy(v.policy, device="cpu")
+        policy = self.policies[v.policy]
+        library = None
+        if v.library is not None:
+            if v.library not in self.libraries:
+                self.libraries[v.library] = MemoryLibrary.load(v.library, fingerprint=policy.fingerprint())
+            library = self.libraries[v.library]
+        agent = MemoryAugmentedPolicy(policy, library, AugmentConfig(mode=v.mode, temperature=v.temperature))
+        return agent, library is not None
+
+    def run(self, unit: Unit) -> dict:
+        from mapvla.envs.perturbations import get_perturbation
+        from mapvla.eval.rollout import run_episode
+
+        v = self.variants[unit.variant]
+        env = self._env(unit.task)
+        # a fresh perturbation per episode: its outcome depends on (task, init state, seed) only, not on the
+        # episodes this worker ran before
+        env.perturbation = get_perturbation(v.perturbation)
+        agent, needs_task = self._agent(v)
+        p = self.job.protocol
+        res = run_episode(
+            env,
+            agent,
+            # a local agent finds its memory by what the task is; a server matches the prompt itself
+            task=(unit.task if v.server is not None else env.identity) if needs_task else None,
+            init_state=unit.trial,
+            seed=unit.seed,
+            replan=p.replan,
+            max_steps=p.max_steps,
+        )
+        if v.server is not None:
+            agent.end_episode(res.success)  # the server frees the episode's state now
+        rec = {"variant": unit.variant, "task": unit.task, "seed": unit.seed, "trial": unit.trial, "time": time.time()}
+        rec.update(res.to_dict())
+        return rec
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            with contextlib.suppress(Exception):
+                env.close()
+        self.envs.clear()
+        for agent in self.remote.values():
+            with contextlib.suppress(Exception):
+                agent.close()
+        self.remote.clear()
+
+
+# ------------------------------------------------------------------------------------------- evaluate
 def evaluate(
     variants: Sequence[Variant],
     protocol: Protocol,
     out_dir: str | os.PathLike,
     workers: int = 2,
-    package_size: int = 5,
     progress: bool = True,
+    *,
+    backend: str = "process",
+    ray_address: str | None = None,
+    retries: int = 2,
+    envs_per_worker: int = 1,
 ) -> list[dict]:
-    """Run every unit not yet in ``out_dir/episodes.jsonl``; return all recorded episodes."""
+    """Run every unit not yet in ``out_dir/episodes.jsonl``; return all recorded episodes.
+
+    ``workers``: parallel workers (``0`` runs in this process, as ``backend="inline"``); ``backend``:
+    ``process`` (default), ``inline`` or ``ray`` (``ray_address`` None: a local Ray for the run).
+    ``retries``: extra runs of an episode whose worker died before its error record is written. Everything
+    is checked first (:func:`check_evaluation`); no worker starts on a request that cannot be met."""
+    from mapvla.jobs import Runner
+
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    names = [v.name for v in variants]
-    if len(set(names)) != len(names):
-        raise ValueError(f"variant names must be unique: {names}")
-    for v in variants:
-        if not Path(v.policy).exists():
-            raise FileNotFoundError(f"variant {v.name!r}: policy checkpoint {v.policy} does not exist")
-        if v.library is not None and not Path(v.library).exists():
-            raise FileNotFoundError(f"variant {v.name!r}: memory library {v.library} does not exist")
-    path = out / "episodes.jsonl"
-    done = {Unit(e["variant"], e["task"], e["seed"], e["trial"]).key for e in read_episodes(path) if "variant" in e}
-    todo = [u for u in plan_units(variants, protocol) if u.key not in done]
-    (out / "protocol.json").write_text(
-        json.dumps({"protocol": asdict(protocol), "variants": [asdict(v) for v in variants]}, indent=2),
-        encoding="utf-8",
+    check_evaluation(variants, protocol, out)
+    if workers <= 0 and backend == "process":
+        backend = "inline"
+    if envs_per_worker < 1:
+        raise EvaluationError(f"envs_per_worker: {envs_per_worker}; must be >= 1")
+    runner = Runner(
+        EvalJob(tuple(variants), protocol, envs_per_worker),
+        backend=backend,
+        workers=max(1, workers),
+        retries=retries,
+        ray_address=ray_address,
+        progress=progress,
+        desc="evaluate",
+        unit_name="episode",
     )
-    if todo:
-        _run(todo, {v.name: v for v in variants}, protocol, path, workers, package_size, progress)
+    out.mkdir(parents=True, exist_ok=True)
+    _write_protocol(out, variants, protocol)
+    path = out / EPISODES
+    runner.run(plan_units(variants, protocol), path)
     return read_episodes(path)
 
 
-def _run(todo, variants, protocol, path, workers, package_size, progress) -> None:
-    packages = _packages(todo, package_size)
-    bar = tqdm(total=len(todo), desc="evaluate", disable=not progress, dynamic_ncols=True)
-    with open(path, "a", encoding="utf-8") as f:
-        if workers <= 1:
-            import torch
-
-            threads = torch.get_num_threads()
-            torch.set_num_threads(1)  # as in the workers: one thread per simulator, no spin-waiting on a busy CPU
-            state: dict = {}
-            for pk in packages:
-                for rec in _run_package(pk, variants, protocol, state):
-                    _write(f, rec, bar)
-            _close_state(state)
-            torch.set_num_threads(threads)
-        else:
-            ctx = mp.get_context("spawn")
-            tasks_q, results_q = ctx.Queue(), ctx.Queue()
-            for pk in packages:
-                tasks_q.put(pk)
-            procs = []
-            for _ in range(min(workers, len(packages))):
-                tasks_q.put(None)
-                p = ctx.Process(target=_worker, args=(tasks_q, results_q, variants, protocol), daemon=True)
-                p.start()
-                procs.append(p)
-            remaining = len(todo)
-            try:
-                while remaining > 0:
-                    try:
-                        rec = results_q.get(timeout=5.0)
-                    except queue_mod.Empty:
-                        if not any(p.is_alive() for p in procs):
-                            raise RuntimeError("all evaluation workers died; see their output above") from None
-                        continue
-                    if rec.get("worker_error"):
-                        raise RuntimeError(f"evaluation worker failed:\n{rec['worker_error']}")
-                    _write(f, rec, bar)
-                    remaining -= 1
-            finally:
-                for p in procs:
-                    if p.is_alive():
-                        p.terminate()
-                    p.join(timeout=10)
-    bar.close()
-
-
-def _write(f, rec: dict, bar) -> None:
-    f.write(json.dumps(rec) + "\n")
-    f.flush()
-    bar.update(1)
-    if "success" in rec:
-        bar.set_postfix(last=f"{rec['variant']} t{rec['task']} {'ok' if rec['success'] else 'fail'}")
-
-
-def _worker(tasks_q, results_q, variants, protocol) -> None:
-    os.environ.setdefault("LP_NUM_THREADS", "1")
-    import torch
-
-    torch.set_num_threads(1)
-    state: dict = {}
-    try:
-        while True:
-            pk = tasks_q.get()
-            if pk is None:
-                break
-            for rec in _run_package(pk, variants, protocol, state):
-                results_q.put(rec)
-    except Exception:
-        results_q.put({"worker_error": traceback.format_exc()})
-    finally:
-        _close_state(state)
-
-
-def _close_state(state: dict) -> None:
-    env = state.get("env")
-    if env is not None:
-        env.close()
-
-
-def _run_package(pk: list[Unit], variants: dict, protocol: Protocol, state: dict) -> Iterable[dict]:
-    """Run a package of units of one (task, variant, seed). ``state`` caches the env and loaded models."""
-    from mapvla.envs.libero.env import LiberoConfig, LiberoEnv
-    from mapvla.envs.perturbations import get_perturbation
-    from mapvla.eval.rollout import run_episode
-    from mapvla.offline.library import MemoryLibrary
-    from mapvla.online.augmented import AugmentConfig, MemoryAugmentedPolicy
-    from mapvla.policies import load_policy
-
-    task = pk[0].task
-    var: Variant = variants[pk[0].variant]
-    if state.get("task") != task:
-        _close_state(state)
-        cfg = LiberoConfig(
-            suite=protocol.suite,
-            task_id=task,
-            image_size=protocol.image_size,
-            max_steps=protocol.max_steps,
-            num_wait_steps=protocol.num_wait_steps,
-        )
-        state["env"] = LiberoEnv(cfg)
-        state["task"] = task
-    env = state["env"]
-    env.perturbation = get_perturbation(var.perturbation)
-    models = state.setdefault("models", {})
-    if var.policy not in models:
-        models[var.policy] = load_policy(var.policy, device="cpu")
-    policy = models[var.policy]
-    libs = state.setdefault("libraries", {})
-    library = None
-    if var.library is not None:
-        if var.library not in libs:
-            libs[var.library] = MemoryLibrary.load(var.library, fingerprint=policy.fingerprint())
-        library = libs[var.library]
-    agent = MemoryAugmentedPolicy(policy, library, AugmentConfig(mode=var.mode, temperature=var.temperature))
-    task_key = task if library is not None else None
-    for u in pk:
-        res = run_episode(
-            env,
-            agent,
-            task=task_key,
-            init_state=u.trial,
-            seed=u.seed,
-            replan=protocol.replan,
-            max_steps=protocol.max_steps,
-        )
-        rec = {"variant": u.variant, "task": u.task, "seed": u.seed, "trial": u.trial, "time": time.time()}
-        rec.update(res.to_dict())
-        yield rec
-
-
 # ------------------------------------------------------------------------------------------- summaries
-
-
 @dataclass
 class Cell:
     """Success of one variant on one task: mean over all trials, per-seed rates and their spread."""

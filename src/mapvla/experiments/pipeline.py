@@ -24,6 +24,7 @@ from mapvla.offline.build import MemoryConfig
 from mapvla.offline.tuning import TuneConfig
 from mapvla.policies.pi0tiny.configuration import Pi0TinyConfig
 from mapvla.policies.pi0tiny.training import TrainConfig
+from mapvla.shared.errors import UserError
 
 REPO = Path(__file__).resolve().parents[3]
 COMMITTED_POLICY = REPO / "artifacts" / "pi0tiny-libero10" / "checkpoint"
@@ -41,6 +42,8 @@ class RunConfig:
     collect_seed: int = 0
     image_size: int = 128
     workers: int = 2
+    backend: str = "process"  # where evaluation and collection workers run: process, inline or ray
+    ray_address: str | None = None  # backend ray: None starts a local Ray for the run; else a cluster address
     policy_checkpoint: str | None = None  # an existing base policy; None: train into <workdir>/policy
     library: str | None = None  # an existing memory library; None: build into <workdir>/memory
     policy: Pi0TinyConfig = field(default_factory=Pi0TinyConfig)
@@ -90,9 +93,12 @@ def ensure_dataset(cfg: RunConfig) -> Path:
     if cfg.data is not None:
         path = Path(cfg.data)
         if not path.exists():
-            raise FileNotFoundError(f"dataset {path} does not exist")
+            raise UserError(
+                f"dataset {path} does not exist; make it with: mapvla collect --tasks "
+                f"{' '.join(map(str, cfg.tasks))} --demos-per-task {cfg.demos_per_task} --workers 2 --out {path}"
+            )
         return path
-    from mapvla.data.collect import CollectConfig, collect
+    from mapvla.experts.collect import CollectConfig, collect
 
     out = Path(cfg.workdir) / "data"
     log(f"collecting {cfg.demos_per_task} demos x tasks {list(cfg.tasks)} into {out} (resumes if interrupted)")
@@ -104,6 +110,8 @@ def ensure_dataset(cfg: RunConfig) -> Path:
             seed=cfg.collect_seed,
             image_size=cfg.image_size,
             workers=cfg.workers,
+            backend=cfg.backend,
+            ray_address=cfg.ray_address,
             command=" ".join(sys.argv),
         )
     )
@@ -191,7 +199,14 @@ def run(cfg: RunConfig, command: str | None = None) -> dict:
         variants = [Variant(m, str(policy_ck), m, None if m == "base" else str(library)) for m in cfg.main_modes]
         main_protocol = _with_tasks(cfg.main, cfg.tasks)
         log(f"evaluating {[v.name for v in variants]}: {main_protocol.describe()}")
-        evaluate(variants, main_protocol, work / "eval" / "main", workers=cfg.workers)
+        evaluate(
+            variants,
+            main_protocol,
+            work / "eval" / "main",
+            workers=cfg.workers,
+            backend=cfg.backend,
+            ray_address=cfg.ray_address,
+        )
         sections["main"] = work / "eval" / "main"
     if "fewshot" in cfg.experiments:
         variants = []
@@ -208,6 +223,8 @@ def run(cfg: RunConfig, command: str | None = None) -> dict:
             _with_tasks(cfg.fewshot_protocol, cfg.tasks),
             work / "eval" / "fewshot",
             workers=cfg.workers,
+            backend=cfg.backend,
+            ray_address=cfg.ray_address,
         )
         sections["fewshot"] = work / "eval" / "fewshot"
     if "perturbations" in cfg.experiments:
@@ -223,6 +240,8 @@ def run(cfg: RunConfig, command: str | None = None) -> dict:
             _with_tasks(cfg.perturbation_protocol, cfg.tasks),
             work / "eval" / "perturbations",
             workers=cfg.workers,
+            backend=cfg.backend,
+            ray_address=cfg.ray_address,
         )
         sections["perturbations"] = work / "eval" / "perturbations"
     report_dir = Path(cfg.report) if cfg.report else work / "report"

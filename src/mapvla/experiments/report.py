@@ -56,10 +56,11 @@ def _protocol_line(sec: Section) -> str:
     p = sec.protocol.get("protocol", {})
     if not p:
         return ""
+    from mapvla.eval.runner import Protocol
+
+    fields = {k: tuple(v) if isinstance(v, list) else v for k, v in p.items() if k in Protocol.__dataclass_fields__}
     return (
-        f"*Protocol: {p['suite']}, tasks {p['tasks']}, {p['trials']} trials per task and seed (init states "
-        f"0..{p['trials'] - 1}), seeds {p['seeds']}, replan every {p['replan']} steps, max steps "
-        f"{p['max_steps'] or 'suite default (520)'}, {p['num_wait_steps']} wait steps, {p['image_size']} px renders. "
+        f"*Protocol: {Protocol(**fields).describe()}. "
         "Brackets: 95% Wilson interval over the episodes; ± (only with several seeds): standard deviation "
         "across seeds of the per-seed success rate.*"
     )

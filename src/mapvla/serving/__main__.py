@@ -1,6 +1,8 @@
 """``python -m mapvla.serving``: the same as ``mapvla serve``."""
 
-from mapvla.serving.command import main
+import sys
+
+from mapvla.cli import main
 
 if __name__ == "__main__":
-    main()
+    main(["serve", *sys.argv[1:]])

@@ -11,14 +11,13 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import logging
-import sys
 from pathlib import Path
 
 from mapvla.online.augmented import MODES
 from mapvla.serving.session import UNKNOWN_TASK_CHOICES, SessionConfig
 from mapvla.shared.errors import InputError, UserError
 
-__all__ = ["add_arguments", "build_server", "main", "run"]
+__all__ = ["add_arguments", "build_server", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -126,17 +125,3 @@ def run(args: argparse.Namespace) -> None:
         print(f"serving {args.mode} on {s.url} (library tasks: {tasks}); Ctrl-C stops", flush=True)
 
     server.serve_forever(ready)
-
-
-def main(argv: list[str] | None = None) -> None:
-    parser = add_arguments(
-        argparse.ArgumentParser(
-            prog="python -m mapvla.serving", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-        )
-    )
-    args = parser.parse_args(argv)
-    try:
-        run(args)
-    except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(2) from None

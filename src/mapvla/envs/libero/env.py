@@ -152,6 +152,21 @@ def bddl_scene(bddl_file: str) -> str | None:
     return m.group(1) if m else None
 
 
+def suite_identities(suite: str = "libero_10") -> list[TaskIdentity]:
+    """What every task of a suite is, from its BDDL files alone (parsed, no simulator built): the same
+    identities a :class:`LiberoEnv` of each task reports."""
+    from libero.libero.envs.bddl_utils import robosuite_parse_problem
+
+    bench = _suite(suite)
+    _, get_libero_path, _ = ensure_libero()
+    out = []
+    for i in range(bench.n_tasks):
+        task = bench.get_task(i)
+        path = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
+        out.append(TaskIdentity(bddl_instruction(robosuite_parse_problem(path)), bddl_scene(task.bddl_file), suite, i))
+    return out
+
+
 def list_tasks(suite: str = "libero_10") -> list[tuple[str, str]]:
     """``[(task name, language instruction), ...]`` of a suite."""
     bench = _suite(suite)
@@ -251,6 +266,7 @@ class LiberoEnv:
         if seed is not None:
             self._env.seed(int(seed))
             self._rng = np.random.default_rng(int(seed))
+        self._drop_repeated_samplers()
         self._env.reset()
         self._prepare_model()
         if self.perturbation is not None:
@@ -261,6 +277,27 @@ class LiberoEnv:
             self._env.step(NOOP_ACTION)
         self._refresh_raw()
         return self.observe(render=render)
+
+    def _drop_repeated_samplers(self) -> None:
+        """Make this reset independent of the resets before it.
+
+        LIBERO places the fixtures (cabinet, stove, microwave, racks: their placement is not part of an init
+        state) anew at every reset from numpy's global generator, which ``seed`` pins; but every hard reset also
+        appends another copy of each open/close and on/off joint sampler to a list it never clears, and all
+        copies draw from that generator before the fixtures are placed. So the same seed gave another fixture
+        placement at each reset, and an episode depended on how many episodes its worker ran before (the
+        pairing of variants, and the equality of backends, rest on it not doing so). One copy of each sampler,
+        as the environment's construction leaves it, is kept.
+        """
+        samplers = getattr(self._env.env, "object_property_initializers", None)
+        if isinstance(samplers, list):
+            seen, first = set(), []
+            for s in samplers:
+                key = (type(s), getattr(s, "name", None), getattr(s, "state_type", None))
+                if key not in seen:
+                    seen.add(key)
+                    first.append(s)
+            samplers[:] = first
 
     def step(self, action: np.ndarray, render: bool = False) -> StepResult:
         action = np.asarray(action, dtype=np.float64)

@@ -1,7 +1,7 @@
 """Collect successful scripted-expert demonstrations of LIBERO tasks into a LeRobot v3.0 dataset.
 
-    python -m mapvla.data.collect --tasks 0 1 --demos-per-task 40 --seed 0 --image-size 128 \
-        --workers 2 --out DIR
+    python -m mapvla.experts.collect --tasks 0 1 --demos-per-task 40 --seed 0 --image-size 128 \
+        --workers 2 --out DIR [--backend ray [--ray-address ADDRESS]]
 
 Each attempt starts from a fresh object placement drawn by LIBERO's own reset with a seed derived from
 ``(seed, task, attempt)`` (:func:`attempt_seed`), never from the suite's evaluation init states. The expert
@@ -14,14 +14,19 @@ a line of ``attempts.jsonl``). A re-run with the same settings skips what is the
 is then (re)assembled from the staged episodes. A simulator error is recorded as a failed attempt with its
 message; attempts per task are capped, and a task whose first ``give_up_after`` attempts all fail is
 abandoned.
+
+The attempts run on :mod:`mapvla.jobs` (backends ``inline``, ``process``, ``ray``; each worker keeps its task's
+simulator between attempts). An attempt whose worker dies (a hard simulator crash, a killed process) is run
+again up to ``retries`` times, then recorded as a failed attempt with the reason, and collection goes on.
+On a cluster, workers write the staged episodes themselves: ``out`` must be on a disk every node shares.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import datetime as _dt
 import importlib
+import importlib.util
 import json
 import os
 import platform
@@ -32,7 +37,7 @@ import time
 import traceback
 from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +52,7 @@ from mapvla.data.lerobot import (
     psnr,
 )
 from mapvla.envs.base import CAMERAS
+from mapvla.shared.errors import InputError
 
 STAGING = "mapvla/staging"
 MANIFEST = "mapvla/manifest.json"
@@ -70,7 +76,7 @@ INVARIANTS = (
 )
 
 
-class CollectError(RuntimeError):
+class CollectError(InputError, RuntimeError):
     """A collection that cannot start or resume as asked."""
 
 
@@ -83,7 +89,7 @@ class CollectConfig:
     suite: str = "libero_10"
     image_size: int = 128
     cameras: tuple[str, ...] = CAMERAS
-    workers: int = 2  # 0: run in this process
+    workers: int = 2  # parallel workers; 0: run in this process (backend "inline")
     max_attempts: int | None = None  # per task; None: 2 * demos_per_task + 10
     give_up_after: int = 20  # abandon a task whose first this-many attempts all failed
     max_steps: int | None = None  # expert step cap (None: the suite's limit)
@@ -91,7 +97,10 @@ class CollectConfig:
     keep_failed: bool = False  # also keep unsuccessful episodes (debugging, tests)
     sim_states: bool = True  # save per-frame simulator states in mapvla/episodes/
     video: VideoConfig = VideoConfig()
-    backend: str = "mapvla.data.collect:LiberoBackend"
+    task_backend: str = "mapvla.experts.collect:LiberoBackend"  # module:Class running one task (tests swap it)
+    backend: str = "process"  # where the workers run: "inline", "process" or "ray" (see mapvla.jobs)
+    ray_address: str | None = None  # backend "ray": None starts a local Ray for the run; else a cluster address
+    retries: int = 2  # extra runs of an attempt whose worker died, before it is recorded as failed
     progress: bool = True
     command: str | None = None
 
@@ -119,7 +128,7 @@ class LiberoBackend:
 
     def __init__(self, suite: str, task_id: int, image_size: int, cameras: Sequence[str], max_steps: int | None):
         from mapvla.envs.libero.env import LiberoConfig, LiberoEnv
-        from mapvla.envs.libero.experts.registry import get_expert
+        from mapvla.experts.registry import get_expert
 
         self.expert = get_expert(suite, task_id)  # fails fast (KeyError) when the task has no expert
         self.env = LiberoEnv(LiberoConfig(suite=suite, task_id=task_id, image_size=image_size, cameras=tuple(cameras)))
@@ -132,8 +141,8 @@ class LiberoBackend:
 
     def run(self, env_seed: int, rng: np.random.Generator, action_noise: float = 0.0):
         """One expert episode from the placement of ``env_seed`` (an ``ExpertEpisode`` with sim states);
-        ``action_noise`` perturbs the executed actions (see :class:`~mapvla.envs.libero.experts.run.ActionNoise`)."""
-        from mapvla.envs.libero.experts.run import ActionNoise, run_expert
+        ``action_noise`` perturbs the executed actions (see :class:`~mapvla.experts.record.ActionNoise`)."""
+        from mapvla.experts.record import ActionNoise, run_expert
 
         return run_expert(
             self.env,
@@ -173,44 +182,90 @@ def _load_backend_class(spec: str):
 
 
 # ------------------------------------------------------------------------------------------------ worker
-_BACKENDS: OrderedDict[tuple, object] = OrderedDict()
-_MAX_BACKENDS = 1  # environments kept alive per worker process (each holds ~1-3 GB)
+@dataclass(frozen=True)
+class CollectUnit:
+    """One attempt, as a :mod:`mapvla.jobs` unit: the job description a worker runs."""
+
+    job: dict
+
+    @property
+    def key(self) -> str:
+        return f"{self.job['task']}|{self.job['attempt']}"
+
+    @property
+    def group(self) -> int:
+        return self.job["task"]  # attempts of one task share a worker's simulator
 
 
-def _init_worker() -> None:
-    os.environ["LP_NUM_THREADS"] = "1"  # llvmpipe software rendering: one thread per worker process
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    if os.environ.get("CUDA_VISIBLE_DEVICES") == "" and "MUJOCO_EGL_DEVICE_ID" not in os.environ:
-        # robosuite picks its EGL device from CUDA_VISIBLE_DEVICES and fails on an empty value; the workers
-        # use no CUDA, so let it try every EGL device instead
-        del os.environ["CUDA_VISIBLE_DEVICES"]
+@dataclass(frozen=True)
+class CollectJob:
+    """Collection as a :class:`mapvla.jobs.Job` (what a unit does is all in the unit's job description)."""
+
+    max_backends: int = 1  # task environments kept alive per worker (each holds ~1-3 GB)
+
+    def open(self) -> CollectWorker:
+        return CollectWorker(self.max_backends)
+
+    def error_record(self, unit: CollectUnit, message: str) -> dict:
+        job = unit.job
+        return {
+            "task": job["task"],
+            "attempt": job["attempt"],
+            "seed": job["env_seed"],
+            "success": False,
+            "steps": 0,
+            "frames": 0,
+            "staged": False,
+            "error": message,
+        }
+
+    def record_key(self, record) -> str | None:
+        return f"{record['task']}|{record['attempt']}" if "attempt" in record else None
 
 
-def _get_backend(job: dict):
-    key = (
-        job["backend"],
-        job["suite"],
-        job["task"],
-        job["image_size"],
-        tuple(job["cameras"]),
-        job["max_steps"],
-    )
-    if key in _BACKENDS:
-        _BACKENDS.move_to_end(key)
-        return _BACKENDS[key]
-    cls = _load_backend_class(job["backend"])
-    backend = cls(job["suite"], job["task"], job["image_size"], job["cameras"], job["max_steps"])
-    _BACKENDS[key] = backend
-    while len(_BACKENDS) > _MAX_BACKENDS:
-        _, old = _BACKENDS.popitem(last=False)
-        _close_quietly(old)
-    return backend
+class CollectWorker:
+    """A worker's task backends (simulator + expert), the least recently used closed first."""
 
+    def __init__(self, max_backends: int = 1):
+        if os.environ.get("CUDA_VISIBLE_DEVICES") == "" and "MUJOCO_EGL_DEVICE_ID" not in os.environ:
+            # robosuite picks its EGL device from CUDA_VISIBLE_DEVICES and fails on an empty value; the workers
+            # use no CUDA, so let it try every EGL device instead
+            del os.environ["CUDA_VISIBLE_DEVICES"]
+        self.max_backends = max_backends
+        self.backends: OrderedDict[tuple, object] = OrderedDict()
 
-def _drop_backend(job: dict) -> None:
-    for key in [k for k in _BACKENDS if k[2] == job["task"]]:
-        _close_quietly(_BACKENDS.pop(key))
+    def backend(self, job: dict):
+        key = (
+            job["task_backend"],
+            job["suite"],
+            job["task"],
+            job["image_size"],
+            tuple(job["cameras"]),
+            job["max_steps"],
+        )
+        if key in self.backends:
+            self.backends.move_to_end(key)
+            return self.backends[key]
+        cls = _load_backend_class(job["task_backend"])
+        backend = cls(job["suite"], job["task"], job["image_size"], job["cameras"], job["max_steps"])
+        self.backends[key] = backend
+        while len(self.backends) > self.max_backends:
+            _, old = self.backends.popitem(last=False)
+            _close_quietly(old)
+        return backend
+
+    def drop(self, job: dict) -> None:
+        """Close the task's backend (its simulator may be in a bad state); the next attempt builds it again."""
+        for key in [k for k in self.backends if k[2] == job["task"]]:
+            _close_quietly(self.backends.pop(key))
+
+    def run(self, unit: CollectUnit) -> dict:
+        return run_attempt(self, unit.job)
+
+    def close(self) -> None:
+        for b in self.backends.values():
+            _close_quietly(b)
+        self.backends.clear()
 
 
 def _close_quietly(backend) -> None:
@@ -218,8 +273,8 @@ def _close_quietly(backend) -> None:
         backend.close()
 
 
-def run_attempt(job: dict) -> dict:
-    """Run one attempt (in a worker process); stage the episode if it is kept. Returns the attempt record."""
+def run_attempt(worker: CollectWorker, job: dict) -> dict:
+    """Run one attempt (in a worker); stage the episode if it is kept. Returns the attempt record."""
     t0, c0 = time.time(), time.process_time()
     rec = {
         "task": job["task"],
@@ -233,7 +288,7 @@ def run_attempt(job: dict) -> dict:
         "pid": os.getpid(),
     }
     try:
-        backend = _get_backend(job)
+        backend = worker.backend(job)
     except Exception as e:  # noqa: BLE001 - a task that cannot be built is recorded, not raised
         rec.update(error=f"building the task failed: {type(e).__name__}: {e}", fatal=True)
         rec["seconds"] = round(time.time() - t0, 3)
@@ -248,13 +303,13 @@ def run_attempt(job: dict) -> dict:
         rec["error"] = f"{type(e).__name__}: {e}"
         rec["traceback"] = traceback.format_exc(limit=6)[-2000:]
         rec["seconds"] = round(time.time() - t0, 3)
-        _drop_backend(job)  # rebuild the simulator after a crash
+        worker.drop(job)  # rebuild the simulator after a crash
         return rec
     t_run = time.time() - t0
     rec.update(success=bool(ep.success), steps=int(ep.steps), frames=int(len(ep.actions)), error=ep.error)
     rec["run_seconds"] = round(t_run, 3)
     if ep.error is not None:
-        _drop_backend(job)
+        worker.drop(job)
     if (ep.success or job["keep_failed"]) and len(ep.actions) > 0 and ep.error is None:
         try:
             timing = _stage_episode(job, backend, ep)
@@ -263,7 +318,7 @@ def run_attempt(job: dict) -> dict:
         except Exception as e:  # noqa: BLE001 - rendering or writing failed: record it, keep going
             rec["error"] = f"staging failed: {type(e).__name__}: {e}"
             rec["success"] = False
-            _drop_backend(job)
+            worker.drop(job)
     rec["seconds"] = round(time.time() - t0, 3)
     rec["cpu_seconds"] = round(time.process_time() - c0, 3)
     return rec
@@ -420,13 +475,6 @@ def _read_attempts(staging: Path) -> list[dict]:
     return recs
 
 
-def _append_attempt(staging: Path, rec: dict) -> None:
-    with open(staging / "attempts.jsonl", "a", encoding="utf-8") as f:
-        f.write(json.dumps(rec, sort_keys=True) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-
-
 # ------------------------------------------------------------------------------------------------- main loop
 def collect(config: CollectConfig) -> dict:
     """Collect (or resume) and assemble the dataset in ``config.out``; returns the manifest."""
@@ -434,6 +482,16 @@ def collect(config: CollectConfig) -> dict:
         raise CollectError(f"demos_per_task must be >= 0, got {config.demos_per_task}")
     if not config.tasks:
         raise CollectError("no tasks given")
+    from mapvla.jobs import BACKENDS
+
+    if config.backend not in BACKENDS:
+        raise CollectError(f"backend: {config.backend!r} is unknown; allowed: {', '.join(BACKENDS)}")
+    if config.retries < 0:
+        raise CollectError(f"retries: {config.retries}; must be >= 0")
+    if config.backend == "ray" and importlib.util.find_spec("ray") is None:
+        raise CollectError("backend 'ray' needs Ray, which is not installed: pip install 'mapvla[ray]'")
+    if config.ray_address is not None and config.backend != "ray":
+        raise CollectError(f"ray_address {config.ray_address!r} needs backend 'ray' (backend is {config.backend!r})")
     t_start = time.time()
     out = Path(config.out)
     staging = out / STAGING
@@ -480,13 +538,35 @@ def _job(config: CollectConfig, task: int, attempt: int, staging: Path) -> dict:
         "keep_failed": config.keep_failed,
         "sim_states": config.sim_states,
         "video": asdict(config.video),
-        "backend": config.backend,
+        "task_backend": config.task_backend,
         "staging": str(staging),
     }
 
 
+class _AttemptSource:
+    """The next attempt for a free worker (a :class:`mapvla.jobs.UnitSource`): of the task it worked on last
+    if that task still needs attempts, else of the first task no other worker is on, else of any task."""
+
+    def __init__(self, config: CollectConfig, states: dict[int, _TaskState], staging: Path):
+        self.config, self.states, self.staging = config, states, staging
+
+    def next(self, prefer, held) -> CollectUnit | None:
+        tasks = self.config.tasks
+        order = ([prefer] if prefer in tasks else []) + [t for t in tasks if t not in held and t != prefer]
+        order += [t for t in tasks if t in held and t != prefer]
+        for t in order:
+            st = self.states[t]
+            a = st.next_attempt()
+            if a is not None:
+                st.inflight.add(a)
+                return CollectUnit(_job(self.config, t, a, self.staging))
+        return None
+
+
 def _run_jobs(config: CollectConfig, states: dict[int, _TaskState], staging: Path) -> list[dict]:
     from tqdm import tqdm
+
+    from mapvla.jobs import Runner
 
     total = sum(st.target for st in states.values())
     bar = tqdm(
@@ -500,20 +580,10 @@ def _run_jobs(config: CollectConfig, states: dict[int, _TaskState], staging: Pat
     new_records: list[dict] = []
     counts = {"attempts": 0, "failed": 0}
 
-    def next_job() -> dict | None:
-        for t in config.tasks:
-            st = states[t]
-            a = st.next_attempt()
-            if a is not None:
-                st.inflight.add(a)
-                return _job(config, t, a, staging)
-        return None
-
-    def handle(rec: dict) -> None:
+    def handle(rec: dict) -> None:  # in the lead, after the runner appended the record to attempts.jsonl
         st = states[rec["task"]]
         st.inflight.discard(rec["attempt"])
         st.records[rec["attempt"]] = rec
-        _append_attempt(staging, rec)
         new_records.append(rec)
         counts["attempts"] += 1
         if rec.get("staged"):
@@ -540,76 +610,22 @@ def _run_jobs(config: CollectConfig, states: dict[int, _TaskState], staging: Pat
             bar.write(f"task {rec['task']} attempt {rec['attempt']}: {rec['error'][:200]}")
         bar.set_postfix(attempts=counts["attempts"], failed=counts["failed"])
 
+    backend = "inline" if config.workers <= 0 else config.backend
+    runner = Runner(
+        CollectJob(),
+        backend=backend,
+        workers=max(1, config.workers),
+        retries=config.retries,
+        ray_address=config.ray_address,
+        progress=False,  # the bar above counts kept demonstrations, not attempts
+    )
     try:
-        if config.workers <= 0:
-            _init_worker_in_process()
-            while (job := next_job()) is not None:
-                handle(run_attempt(job))
-        else:
-            _run_pool(config, states, next_job, handle)
+        runner.run(
+            _AttemptSource(config, states, staging), staging / "attempts.jsonl", on_record=handle, sort_keys=True
+        )
     finally:
         bar.close()
-        if config.workers <= 0:
-            for b in list(_BACKENDS.values()):
-                _close_quietly(b)
-            _BACKENDS.clear()
     return new_records
-
-
-def _init_worker_in_process() -> None:
-    os.environ.setdefault("LP_NUM_THREADS", "1")
-
-
-def _run_pool(config: CollectConfig, states: dict[int, _TaskState], next_job, handle) -> None:
-    import multiprocessing as mp
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-    from concurrent.futures.process import BrokenProcessPool
-
-    ctx = mp.get_context("spawn")
-    while True:
-        pool = ProcessPoolExecutor(max_workers=config.workers, mp_context=ctx, initializer=_init_worker)
-        inflight: dict = {}
-        crashed: list[dict] = []
-        broken = False
-        try:
-            while True:
-                while len(inflight) < config.workers and (job := next_job()) is not None:
-                    inflight[pool.submit(run_attempt, job)] = job
-                if not inflight:
-                    return
-                done, _ = wait(inflight, return_when=FIRST_COMPLETED)
-                for fut in done:
-                    job = inflight.pop(fut)
-                    try:
-                        rec = fut.result()
-                    except BrokenProcessPool:
-                        crashed.append(job)
-                        broken = True
-                        continue
-                    handle(rec)
-                if broken:
-                    crashed.extend(inflight.values())
-                    break
-        finally:
-            pool.shutdown(wait=not broken, cancel_futures=True)
-        # a worker process died (a hard simulator crash): the jobs it had are retried once, then recorded
-        for job in crashed:
-            st = states[job["task"]]
-            st.inflight.discard(job["attempt"])
-            n = st.crashes[job["attempt"]] = st.crashes.get(job["attempt"], 0) + 1
-            if n >= 2:
-                handle(
-                    {
-                        "task": job["task"],
-                        "attempt": job["attempt"],
-                        "seed": job["env_seed"],
-                        "success": False,
-                        "steps": 0,
-                        "frames": 0,
-                        "staged": False,
-                        "error": "the worker process died during this attempt (twice)",
-                    }
-                )
 
 
 # ------------------------------------------------------------------------------------------------ assembly
@@ -826,70 +842,7 @@ def machine_description() -> str:
 
 
 # ------------------------------------------------------------------------------------------------ CLI
-def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--tasks", type=int, nargs="+", required=True)
-    p.add_argument("--demos-per-task", type=int, default=40)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--suite", default="libero_10")
-    p.add_argument("--image-size", type=int, default=128)
-    p.add_argument("--cameras", nargs="+", default=list(CAMERAS))
-    p.add_argument("--workers", type=int, default=2, help="worker processes (0: run in this process)")
-    p.add_argument("--max-attempts", type=int, default=None, help="per task (default 2 * demos + 10)")
-    p.add_argument("--give-up-after", type=int, default=20)
-    p.add_argument("--max-steps", type=int, default=None, help="expert step cap (default: the suite's)")
-    p.add_argument(
-        "--action-noise",
-        type=float,
-        default=CollectConfig.action_noise,
-        help="std of the perturbation of executed position actions (recorded actions stay the expert's); 0: off",
-    )
-    p.add_argument("--keep-failed", action="store_true", help="also keep unsuccessful episodes")
-    p.add_argument("--no-sim-states", action="store_true", help="do not save per-frame simulator states")
-    p.add_argument("--crf", type=int, default=VideoConfig.crf)
-    p.add_argument("--gop", type=int, default=VideoConfig.gop)
-    p.add_argument("--assemble-only", action="store_true", help="rebuild the dataset from the staged episodes")
-    p.add_argument("--clean-staging", action="store_true", help="delete the staging folder after assembly")
-    p.add_argument("--out", required=True)
-    p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--backend", default=CollectConfig.backend, help="module:Class running one task (tests)")
-    a = p.parse_args(argv)
-    command = "python -m mapvla.data.collect " + " ".join(sys.argv[1:] if argv is None else argv)
-    config = CollectConfig(
-        out=a.out,
-        tasks=tuple(a.tasks),
-        demos_per_task=a.demos_per_task,
-        seed=a.seed,
-        suite=a.suite,
-        image_size=a.image_size,
-        cameras=tuple(a.cameras),
-        workers=a.workers,
-        max_attempts=a.max_attempts,
-        give_up_after=a.give_up_after,
-        max_steps=a.max_steps,
-        action_noise=a.action_noise,
-        keep_failed=a.keep_failed,
-        sim_states=not a.no_sim_states,
-        video=replace(VideoConfig(), crf=a.crf, gop=a.gop),
-        progress=not a.no_progress,
-        backend=a.backend,
-        command=command,
-    )
-    t0 = time.time()
-    manifest = assemble(a.out, config=config) if a.assemble_only else collect(config)
-    if a.clean_staging:
-        shutil.rmtree(Path(a.out) / STAGING, ignore_errors=True)
-    size = manifest["size"]
-    print(
-        f"{a.out}: {size['episodes']} episodes, {size['frames']} frames, {size['bytes'] / 2**20:.1f} MiB "
-        f"({size['bytes_per_frame']} bytes/frame); attempts {manifest['attempts']}, success rate "
-        f"{manifest['attempt_success_rate']}; {time.time() - t0:.0f} s; PSNR {manifest['psnr_db']}",
-        flush=True,
-    )
-    for t, s in manifest["tasks"].items():
-        print(f"  task {t}: kept {s['kept']}/{s['target']}, attempts {s['attempts']}, successes {s['successes']}")
-    return manifest
+if __name__ == "__main__":  # python -m mapvla.experts.collect ... is mapvla collect ...
+    from mapvla.cli import main
 
-
-if __name__ == "__main__":
-    main()
+    main(["collect", *sys.argv[1:]])

@@ -1,4 +1,4 @@
-"""Running a scripted expert: one episode, with the recording that data collection needs."""
+"""Running a scripted expert for one episode, with the recording that data collection needs."""
 
 from __future__ import annotations
 
@@ -7,8 +7,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mapvla.data.episode import is_noop
+from mapvla.envs.base import Observation
 from mapvla.envs.libero.env import LiberoEnv, SimulatorError
-from mapvla.envs.libero.experts.base import ScriptedExpert
+from mapvla.experts.expert import ScriptedExpert
 
 
 @dataclass(frozen=True)
@@ -58,6 +59,20 @@ class ExpertEpisode:
     error: str | None = None
 
 
+def placement_seed(rng: np.random.Generator) -> int:
+    """A reset seed derived from ``rng`` without advancing its stream: the first draw of its next spawned child
+    (``Generator.spawn`` counts the children on the generator's seed sequence, so a generator used for several
+    episodes gives each its own seed)."""
+    return int(rng.spawn(1)[0].integers(2**31))
+
+
+def reset_for_episode(env: LiberoEnv, *, init_state: int | None, seed: int) -> Observation:
+    """``env.reset(init_state, seed)``: with a seed, LIBERO's reset no longer depends on the episodes the
+    environment ran before (:meth:`~mapvla.envs.libero.env.LiberoEnv.reset` drops the joint samplers that
+    earlier resets left behind, and the seed pins the fixture placement)."""
+    return env.reset(init_state=init_state, seed=seed, render=False)
+
+
 def run_expert(
     env: LiberoEnv,
     expert: ScriptedExpert,
@@ -73,12 +88,19 @@ def run_expert(
 ) -> ExpertEpisode:
     """Run ``expert`` for one episode. Stops ``extra_steps`` after success (or at ``max_steps``).
 
+    The episode starts from evaluation init state ``init_state``, or (``None``) from a fresh object placement
+    drawn by LIBERO's reset with ``seed``. It is a function of its arguments alone, not of the episodes that
+    ran before in ``env`` or in the process: see :func:`reset_for_episode`. Without ``seed``, the reset is
+    seeded from a child of ``rng`` (``rng.spawn``), which leaves ``rng``'s own draws as they were.
+
     With ``noise``, the executed position action is perturbed (see :class:`ActionNoise`); the recorded action
     is always the expert's own. The noise draws from ``rng`` after the expert's plan, so a zero-noise run and
     a noisy run of the same seed share the plan's randomisation.
     """
     max_steps = env.max_steps if max_steps is None else max_steps
-    obs = env.reset(init_state=init_state, seed=seed, render=False)
+    if seed is None:
+        seed = placement_seed(rng)
+    obs = reset_for_episode(env, init_state=init_state, seed=seed)
     expert.reset(env, rng)
     rec: dict[str, list] = {k: [] for k in ("s", "a", "k", "p", "q", "g", "sim", "goal")}
     success, steps, after, prev_g, error = False, 0, 0, None, None

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from mapvla.envs.libero.experts.base import ScriptedExpert
+from mapvla.experts.expert import ScriptedExpert
 
 _EXPERTS: dict[tuple[str, int], type[ScriptedExpert]] = {}
 
 
 def register(cls: type[ScriptedExpert]) -> type[ScriptedExpert]:
+    """Class decorator: make ``cls`` the expert of ``(cls.suite, cls.task_id)``."""
     key = (cls.suite, cls.task_id)
     if key in _EXPERTS:
         raise ValueError(f"two experts registered for {key}: {_EXPERTS[key].__name__} and {cls.__name__}")
@@ -16,10 +17,11 @@ def register(cls: type[ScriptedExpert]) -> type[ScriptedExpert]:
 
 
 def _load_all() -> None:
-    from mapvla.envs.libero.experts import articulated, pick_place  # noqa: F401
+    import mapvla.experts.libero10  # noqa: F401  (registers its experts on import)
 
 
 def get_expert(suite: str, task_id: int) -> ScriptedExpert:
+    """A new expert for ``suite`` task ``task_id``; ``KeyError`` naming the experts that exist otherwise."""
     _load_all()
     try:
         return _EXPERTS[(suite, task_id)]()
@@ -29,5 +31,6 @@ def get_expert(suite: str, task_id: int) -> ScriptedExpert:
 
 
 def available_experts() -> list[tuple[str, int]]:
+    """``(suite, task id)`` of every registered expert, sorted."""
     _load_all()
     return sorted(_EXPERTS)

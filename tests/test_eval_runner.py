@@ -1,0 +1,242 @@
+"""Evaluation on the job runner: checks before any worker starts, folder identity, init-state slices, and
+small real LIBERO runs (resume, backend equivalence, a policy server as the agent)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mapvla.eval.runner import (
+    EPISODES,
+    EvalJob,
+    EvaluationError,
+    Protocol,
+    Unit,
+    Variant,
+    check_evaluation,
+    evaluate,
+    plan_units,
+    protocol_identity,
+    read_episodes,
+    summarize,
+    variant_mean,
+)
+from mapvla.shared.errors import InputError
+
+ROOT = Path(__file__).resolve().parents[1]
+POLICY = str(ROOT / "artifacts" / "pi0tiny-libero10" / "checkpoint")
+LIBRARY = str(ROOT / "artifacts" / "memory-libero10")
+COUNTS = (50,) * 10  # init states per task of libero_10
+TIMING = {"time", "wall_s", "retrieval_ms", "policy_ms"}
+
+BASE = Variant("base", POLICY, "base")
+MAPVLA = Variant("mapvla", POLICY, "mapvla", LIBRARY)
+
+
+def check(variants=(BASE,), out=None, **protocol):
+    check_evaluation(list(variants), Protocol(**{"tasks": (5, 6), **protocol}), out, init_states=COUNTS)
+
+
+@pytest.mark.parametrize(
+    ("protocol", "message"),
+    [
+        ({"tasks": (11,)}, r"protocol.tasks: task 11 is out of range for libero_10 \(0..9\)"),
+        ({"tasks": (-1,)}, r"task -1 is out of range"),
+        ({"tasks": ()}, r"protocol.tasks: empty"),
+        ({"trials": 0}, r"protocol.trials: 0; must be >= 1"),
+        ({"trials": 60}, r"protocol.trials: 60 from first_trial 0 reaches init state 59, but libero_10 task 5 has 50"),
+        ({"trials": 5, "first_trial": 46}, r"reaches init state 50, .* \(0..49\)"),
+        ({"init_states": (3, 50)}, r"protocol.init_states: \[3, 50\] reaches init state 50"),
+        ({"init_states": (3, 3)}, r"repeats an init state"),
+        ({"seeds": ()}, r"protocol.seeds: empty"),
+        ({"replan": 0}, r"protocol.replan: 0; must be >= 1"),
+        ({"max_steps": 0}, r"protocol.max_steps: 0"),
+        ({"first_trial": -2}, r"protocol.first_trial: -2"),
+    ],
+)
+def test_protocol_mistakes_are_one_line_errors(protocol, message):
+    with pytest.raises(EvaluationError, match=message) as e:
+        check(**protocol)
+    assert "\n" not in str(e.value) and isinstance(e.value, InputError) and isinstance(e.value, ValueError)
+
+
+def test_variant_mistakes_are_one_line_errors(tmp_path):
+    cases = [
+        ([BASE, Variant("base", POLICY)], r"variant names must be unique; repeated: \['base'\]"),
+        ([Variant("x", POLICY, "fancy")], r"variant 'x': mode 'fancy' is unknown; allowed: base, universal"),
+        ([Variant("x", str(tmp_path / "nope"))], r"variant 'x': policy checkpoint .*nope does not exist"),
+        ([Variant("x", POLICY, "mapvla")], r"variant 'x': mode 'mapvla' needs a memory library"),
+        ([Variant("x", POLICY, "stage", str(tmp_path))], r"variant 'x': .*not a memory library|missing"),
+        ([Variant("x", POLICY, perturbation="fog")], r"variant 'x': unknown perturbation 'fog'"),
+        ([Variant("x", POLICY, temperature=0.0)], r"temperature 0.0; must be > 0"),
+        ([Variant("x", "", server="http://host:1")], r"server 'http://host:1'; must be a ws:// or wss:// URL"),
+        ([], r"variants: none given"),
+    ]
+    for variants, message in cases:
+        with pytest.raises(EvaluationError, match=message):
+            check(variants)
+
+
+def test_a_library_lacking_a_task_is_refused_before_any_work():
+    check([MAPVLA])  # tasks 5 and 6 are in it
+    # found by what the task is (the scene's instruction), and the message lists what the library has
+    with pytest.raises(
+        EvaluationError,
+        match=r"protocol.tasks: task 0 of libero_10.*no task of the memory library is 'put both the alphabet soup"
+        r".*library has: 'pick up the book",
+    ):
+        check([BASE, MAPVLA], tasks=(5, 0))
+    check([BASE], tasks=(0,))  # the base policy needs no library
+
+
+def test_init_state_selection():
+    assert Protocol(trials=3).trial_ids() == [0, 1, 2]
+    assert Protocol(trials=3, first_trial=10).trial_ids() == [10, 11, 12]
+    assert Protocol(trials=3, init_states=(7, 2)).trial_ids() == [7, 2]  # an explicit list wins
+    units = plan_units([BASE], Protocol(tasks=(5,), seeds=(7, 8), trials=2, first_trial=4))
+    assert [u.key for u in units] == ["base|5|7|4", "base|5|7|5", "base|5|8|4", "base|5|8|5"]
+    assert {u.group for u in units} == {5}
+    assert "init states 4..5" in Protocol(trials=2, first_trial=4).describe()
+
+
+def _folder_with_one_episode(out: Path, protocol: Protocol, variants=(BASE,)) -> None:
+    from mapvla.eval.runner import _write_protocol
+
+    out.mkdir(parents=True, exist_ok=True)
+    _write_protocol(out, list(variants), protocol)
+    rec = EvalJob(tuple(variants), protocol).error_record(Unit("base", 5, 7, 0), "x")
+    (out / EPISODES).write_text(json.dumps(rec) + "\n")
+
+
+def test_a_folder_of_another_protocol_is_refused(tmp_path):
+    out = tmp_path / "eval"
+    _folder_with_one_episode(out, Protocol(tasks=(5, 6), replan=5))
+    check(out=out, replan=5)  # the same protocol: resumes
+    check(out=out, replan=5, trials=20, tasks=(5,), seeds=(1,))  # more trials, other tasks or seeds: extends
+    check(out=out, max_steps=520)  # None is the suite's 520: the same protocol
+    with pytest.raises(EvaluationError, match=r"another protocol \(protocol.replan: stored 5, now 1\)"):
+        check(out=out, replan=1)
+    with pytest.raises(EvaluationError, match=r"protocol.image_size: stored 128, now 64"):
+        check(out=out, image_size=64)
+    with pytest.raises(EvaluationError, match=r"variant 'base' was evaluated there with another mode"):
+        check([Variant("base", POLICY, "task", LIBRARY)], out=out)
+    check([BASE, MAPVLA], out=out)  # a new variant joins the folder
+    # a folder with episodes and no protocol.json cannot be trusted
+    (out / "protocol.json").unlink()
+    with pytest.raises(EvaluationError, match="no protocol.json"):
+        check(out=out)
+
+
+def test_protocol_json_of_an_older_run_is_understood(tmp_path):
+    from dataclasses import asdict
+
+    out = tmp_path / "old"
+    out.mkdir()
+    old = {"protocol": {**asdict(Protocol(tasks=(5,), replan=5)), "tasks": [5], "seeds": [7]}, "variants": []}
+    del old["protocol"]["first_trial"], old["protocol"]["init_states"]  # fields an older version lacked
+    (out / "protocol.json").write_text(json.dumps(old))
+    (out / EPISODES).write_text(json.dumps({"variant": "base", "task": 5, "seed": 7, "trial": 0, "success": 1}) + "\n")
+    check(out=out)
+    with pytest.raises(EvaluationError, match="protocol.suite: stored 'libero_10', now 'libero_90'"):
+        check_evaluation([BASE], Protocol(suite="libero_90", tasks=(5,)), out, init_states=COUNTS)
+    assert protocol_identity(old["protocol"])["max_steps"] == 520
+
+
+def test_job_assets_and_records():
+    job = EvalJob((BASE, MAPVLA, Variant("remote", "", server="ws://h:1")), Protocol())
+    assert job.assets() == {f"policy:{POLICY}": POLICY, f"library:{LIBRARY}": LIBRARY}
+    moved = job.with_assets({f"policy:{POLICY}": "/w/p", f"library:{LIBRARY}": "/w/l"})
+    assert [(v.policy, v.library) for v in moved.variants] == [("/w/p", None), ("/w/p", "/w/l"), ("", None)]
+    rec = job.error_record(Unit("mapvla", 5, 7, 3), "died")
+    assert (rec["success"], rec["steps"], rec["error"]) == (False, 0, "died")
+    assert job.record_key(rec) == "mapvla|5|7|3" and job.record_key({"other": 1}) is None
+    cells = summarize([rec, {**rec, "trial": 4, "success": True}])
+    assert cells["mapvla"][5].trials == 2 and cells["mapvla"][5].successes == 1
+
+
+def brute_force_variant_mean(eps):
+    tasks = sorted({e["task"] for e in eps})
+    seeds = sorted({e["seed"] for e in eps})
+    task_means = [np.mean([e["success"] for e in eps if e["task"] == t]) for t in tasks]
+    per_seed = {}
+    for s in seeds:
+        rates = [
+            np.mean([e["success"] for e in eps if e["task"] == t and e["seed"] == s])
+            for t in tasks
+            if any(e["task"] == t and e["seed"] == s for e in eps)
+        ]
+        per_seed[s] = float(np.mean(rates))
+    return float(np.mean(task_means)), (float(np.std(list(per_seed.values()))) if len(seeds) > 1 else 0.0), per_seed
+
+
+def test_summaries_match_a_brute_force_reference():
+    rng = np.random.default_rng(0)
+    eps = [
+        {"variant": "v", "task": t, "seed": s, "trial": i, "success": bool(rng.random() < 0.4)}
+        for t in (0, 3)
+        for s in (7, 8, 9)
+        for i in range(int(rng.integers(1, 6)))
+    ]
+    mean, std, per_seed = variant_mean(summarize(eps)["v"])
+    ref = brute_force_variant_mean(eps)
+    assert mean == pytest.approx(ref[0]) and std == pytest.approx(ref[1])
+    assert per_seed == pytest.approx(ref[2])
+
+
+# ----------------------------------------------------------------------------------------------- LIBERO
+def strip(eps):
+    return sorted(
+        ({k: v for k, v in e.items() if k not in TIMING} for e in eps), key=lambda e: (e["variant"], e["task"])
+    )
+
+
+@pytest.mark.libero
+def test_evaluate_checks_first_runs_and_resumes_in_libero(tmp_path):
+    out = tmp_path / "eval"
+    proto = Protocol(tasks=(5,), trials=1, first_trial=3, seeds=(7,), max_steps=10, image_size=32)
+    with pytest.raises(EvaluationError, match="task 12 is out of range"):
+        evaluate([BASE], Protocol(tasks=(12,)), out, workers=0, progress=False)
+    assert not out.exists()  # nothing was started or written
+    eps = evaluate([BASE, MAPVLA], proto, out, workers=0, progress=False)
+    assert sorted((e["variant"], e["trial"], e["steps"]) for e in eps) == [("base", 3, 10), ("mapvla", 3, 10)]
+    assert all(e["queries"] == 2 for e in eps)  # replan 5: queries at steps 0 and 5
+    again = evaluate([BASE, MAPVLA], proto, out, workers=0, progress=False)
+    assert len(again) == 2 and len(read_episodes(out / EPISODES)) == 2
+    stored = json.loads((out / "protocol.json").read_text())
+    assert stored["identity"]["max_steps"] == 10 and {v["name"] for v in stored["variants"]} == {"base", "mapvla"}
+    with pytest.raises(EvaluationError, match="another protocol"):
+        evaluate([BASE], Protocol(tasks=(5,), trials=1, max_steps=10, image_size=32, replan=2), out, workers=0)
+
+
+@pytest.mark.libero
+@pytest.mark.slow
+def test_backends_give_identical_episodes_in_libero(tmp_path):
+    pytest.importorskip("ray")
+    proto = Protocol(tasks=(5, 6), trials=1, seeds=(7,), max_steps=20, image_size=32)
+    runs = {}
+    for backend, workers in (("inline", 1), ("process", 2), ("ray", 2)):
+        runs[backend] = strip(evaluate([MAPVLA], proto, tmp_path / backend, workers, False, backend=backend))
+    assert len(runs["inline"]) == 2 and all(e["error"] is None for e in runs["inline"])
+    assert runs["process"] == runs["inline"] and runs["ray"] == runs["inline"]
+
+
+@pytest.mark.libero
+def test_a_policy_server_gives_the_in_process_episodes(tmp_path):
+    pytest.importorskip("mapvla.serving.client")
+    from mapvla.offline.library import MemoryLibrary
+    from mapvla.policies import load_policy
+    from mapvla.serving.server import PolicyServer, ServerConfig
+    from mapvla.serving.session import SessionConfig
+
+    policy = load_policy(POLICY, device="cpu")
+    library = MemoryLibrary.load(LIBRARY, fingerprint=policy.fingerprint())
+    proto = Protocol(tasks=(5,), trials=1, seeds=(7,), max_steps=12, image_size=64)  # a server takes >= 64 px
+    local = evaluate([MAPVLA], proto, tmp_path / "local", workers=0, progress=False)
+    with PolicyServer(policy, library, SessionConfig(mode="mapvla"), ServerConfig(port=0)).start() as server:
+        remote = evaluate(
+            [Variant("mapvla", "", "mapvla", server=server.url)], proto, tmp_path / "remote", workers=0, progress=False
+        )
+    assert strip(remote) == strip(local)
