@@ -271,6 +271,10 @@ def cmd_convert_hdf5(a: argparse.Namespace) -> None:
     print(json.dumps(summary, indent=2))
 
 
+def _missing_extra(extra: str, e: ImportError) -> None:
+    raise UserError(f"this command needs the {extra!r} extra ({e}); install it with: pip install 'mapvla[{extra}]'")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="mapvla", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -350,11 +354,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True)
     s.set_defaults(func=cmd_report)
 
-    from mapvla.serving import command as serve_command
-
     s = sub.add_parser("serve", help="serve a policy (with its memory) over openpi's websocket protocol")
-    serve_command.add_arguments(s)
-    s.set_defaults(func=serve_command.run)
+    try:
+        from mapvla.serving import command as serve_command
+    except ImportError as e:  # the serve extra (msgpack, websockets) is optional: say so when it is used
+        s.add_argument("rest", nargs=argparse.REMAINDER)
+        s.set_defaults(func=lambda a, e=e: _missing_extra("serve", e))
+    else:
+        serve_command.add_arguments(s)
+        s.set_defaults(func=serve_command.run)
 
     s = sub.add_parser("diagnose", help="segmentation agreement and stage-retrieval accuracy of a library")
     s.add_argument("--library", required=True)

@@ -241,7 +241,7 @@ def check_evaluation(
             if importlib.util.find_spec("mapvla.serving.client") is None:
                 raise EvaluationError(f"{where}: server {v.server!r} needs mapvla.serving.client, not installed here")
             continue  # the server holds the policy and the library
-        if not Path(v.policy).exists():
+        if not Path(str(v.policy).removeprefix("lerobot:")).exists():  # lerobot:PATH names a LeRobot folder
             raise EvaluationError(f"{where}: policy checkpoint {v.policy} does not exist")
         if v.mode != "base" and v.library is None:
             raise EvaluationError(f"{where}: mode {v.mode!r} needs a memory library (library is None)")
