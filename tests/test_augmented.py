@@ -1,5 +1,7 @@
 """The memory-augmented wrapper on a real (tiny) policy and library."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -38,7 +40,12 @@ def test_every_mode_runs(setup, mode):
     if mode in ("stage", "mapvla"):
         assert "stage" in agent.last_info and agent.last_info["retrieval_ms"] >= 0
     if mode == "mapvla":
-        assert 0.0 <= agent.last_info["alpha"] <= 1.0
+        # alpha is the paper's softmax of the two logged distances (temperature 1), recomputed here
+        info = agent.last_info
+        d = info["d_base"] - info["d_mem"]
+        expected = 1.0 / (1.0 + math.exp(-d)) if d >= 0 else math.exp(d) / (1.0 + math.exp(d))
+        assert info["alpha"] == pytest.approx(expected, rel=1e-6, abs=1e-12)
+        assert 0.0 <= info["d_mem_gripper"] <= info["d_mem"] + 1e-9
 
 
 def test_mapvla_is_the_blend_of_stage_and_base_under_the_same_noise(setup):

@@ -123,7 +123,9 @@ def test_library_diagnostics_reach_the_report(pipeline, tmp_path):
     key = next(iter(diag["segmentation"]))
     seg, ret = diag["segmentation"][key], diag["retrieval"][key]
     assert seg["num_stages"] >= 2 and 0 <= seg["accuracy"] <= 1
-    assert 0 <= ret["aligned"] <= ret["aligned_within_one"] <= 1
+    # the library's own demos retrieve their own stages well (leave-one-demo-out): a broken retrieval or
+    # a label misalignment drops this far below
+    assert ret["aligned"] >= 0.6 and ret["aligned_within_one"] >= ret["aligned"]
     md = diagnostics_markdown(diag)
     assert md.count("\n|") == 3  # header, rule, one task
     data = write_report(tmp_path / "r", {}, "pytest", extra={"diagnostics": diag, "diagnostics_markdown": md})

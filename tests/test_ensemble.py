@@ -49,8 +49,12 @@ def test_matches_direct_formula(t, temperature):
 def test_large_values_stay_finite(t):
     a_mem, a_base, a_ref = t
     action, alpha = ensemble(a_mem, a_base, a_ref)
-    assert 0.0 <= alpha <= 1.0 and np.all(np.isfinite(action))
+    assert np.all(np.isfinite(action))
     d_mem, d_base = chunk_sq_distance(a_mem, a_ref), chunk_sq_distance(a_base, a_ref)
+    # the softmax of the two distances written out with Python floats, each branch overflow-free
+    x = float(d_base - d_mem)
+    expected = 1.0 / (1.0 + math.exp(-x)) if x >= 0 else math.exp(x) / (1.0 + math.exp(x))
+    assert alpha == pytest.approx(expected, rel=1e-9, abs=1e-300)
     if d_base - d_mem > 40:
         assert alpha == 1.0
     elif d_mem - d_base > 40:

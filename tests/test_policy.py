@@ -235,3 +235,39 @@ def test_multi_draw_loss_equals_single_draws(policy):
     multi = policy.flow_matching_loss_multi(pre, inp, actions, noise, tau, mask)
     single = torch.stack([policy.flow_matching_loss(pre, inp, actions, noise[k], tau[k], mask) for k in range(2)])
     torch.testing.assert_close(multi, single, atol=1e-5, rtol=1e-5)
+
+
+def test_heldout_evaluation_and_best_checkpoint(tiny_config, tiny_frames, tmp_path):
+    """eval_log.jsonl holds the held-out loss at every eval step; checkpoint_best is the argmin's weights."""
+    from conftest import synthetic_episodes
+    from mapvla.data.frames import FrameSet
+    from mapvla.policies.pi0tiny.training import TrainConfig, fixed_draws, heldout_loss, read_log, train_policy
+
+    held = FrameSet.from_episodes(synthetic_episodes(2, seed=5), tiny_config.image_size, tiny_config.cameras)
+    cfg = TrainConfig(
+        steps=12, batch_size=8, lr=2e-3, warmup_steps=1, checkpoint_every=12, eval_every=3, select="heldout"
+    )
+    train_policy(tiny_frames, tmp_path, tiny_config, cfg, progress=False, heldout=held)
+    log = read_log(tmp_path / "eval_log.jsonl")
+    assert [r["step"] for r in log] == [3, 6, 9, 12]
+    best = min(log, key=lambda r: r["heldout_loss"])
+    best_ck = Pi0TinyPolicy.from_pretrained(tmp_path / "checkpoint_best")
+    assert best_ck.training_info["step"] == best["step"]
+    # the logged value is the loss of that checkpoint under the documented fixed draws
+    idx = np.arange(len(held))
+    noise, tau = fixed_draws(best_ck, len(idx), cfg.eval_flow_samples, cfg.eval_seed)
+    assert abs(heldout_loss(best_ck, held, idx, noise, tau) - best["heldout_loss"]) < 1e-5
+    last = Pi0TinyPolicy.from_pretrained(tmp_path / "checkpoint")
+    assert last.training_info["step"] == 12
+    with pytest.raises(ValueError, match="needs held-out frames"):
+        train_policy(tiny_frames, tmp_path / "x", tiny_config, cfg, progress=False)
+
+
+def test_committed_checkpoint_still_loads():
+    from pathlib import Path
+
+    ck = Path(__file__).resolve().parents[1] / "artifacts" / "pi0tiny-libero10" / "checkpoint"
+    if not ck.is_dir():
+        pytest.skip("committed checkpoint not present")
+    p = Pi0TinyPolicy.from_pretrained(ck)
+    assert p.prefix_shape == (48, 128)

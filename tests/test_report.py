@@ -81,3 +81,24 @@ def test_ensemble_distances_reach_the_report(tmp_path):
     assert ens["decisive_queries"] == 20 and ens["decisive_gripper_share_median"] == pytest.approx(1.0)
     assert ens["gripper_share_median"] == pytest.approx(0.5)
     assert (tmp_path / "report" / "ensemble_distances.png").is_file()
+
+
+def test_tuning_report_table(tmp_path):
+    rep = {
+        "eval_on": "heldout",
+        "granularities": {
+            "stage": {
+                "mean": {"base_loss": 0.4, "prompted_loss": 0.3, "rel_change": -0.25},
+                "prompts": [
+                    {"base_loss": 0.4, "prompted_loss": 0.3},
+                    {"base_loss": 0.4, "prompted_loss": 0.5},
+                    {"base_loss": None, "prompted_loss": None},
+                ],
+                "norms": {"image": {"ratio": 0.03}, "language": {"ratio": 0.26}},
+            }
+        },
+    }
+    write_report(tmp_path / "r", {}, "pytest", extra={"tuning_report": rep})
+    md = (tmp_path / "r" / "report.md").read_text()
+    assert "measured on held-out demonstrations" in md
+    assert "| stage | 3 | 0.4000 | 0.3000 | -25.0% | 1/2 | 0.03, 0.26 |" in md

@@ -263,9 +263,22 @@ def test_stage_retrieval_accuracy():
     acc = stage_retrieval_accuracy(demos, labels, 5, true_stages=truth, reference=0)
     assert acc.aligned == 1.0 and acc.aligned_within_one == 1.0 and acc.steps == 120
     assert acc.expert == 1.0 and acc.expert_mapped == 1.0 and acc.per_demo_aligned == [1.0] * 3
-    noisy = [base + 0.3 * rng.standard_normal(base.shape) for _ in range(4)]
-    acc = stage_retrieval_accuracy(noisy, labels + labels[:1], 5, features=ALL_COLUMNS)
-    assert 0.0 <= acc.aligned <= acc.aligned_within_one <= 1.0 and acc.expert is None
+    noisy = [base + 3.0 * rng.standard_normal(base.shape) for _ in range(4)]
+    labs = labels + labels[:1]
+    acc = stage_retrieval_accuracy(noisy, labs, 5, features=ALL_COLUMNS)
+    # brute-force reference: leave one demo out, replay it step by step through the stateless retrieve
+    hits = near = 0
+    for h in range(4):
+        others = [i for i in range(4) if i != h]
+        stage = 0
+        for t in range(40):
+            win = pad_window(noisy[h][: t + 1], 5)
+            r = retrieve(win, [noisy[i] for i in others], [labs[i] for i in others], stage, features=ALL_COLUMNS)
+            stage = r.stage
+            hits += stage == labs[h][t]
+            near += abs(stage - labs[h][t]) <= 1
+    assert acc.aligned == hits / 160 and acc.aligned_within_one == near / 160
+    assert acc.aligned < 1.0 and acc.expert is None  # the noise makes some steps miss
     assert acc.to_dict()["steps"] == 160
     with pytest.raises(ValueError, match="at least 2"):
         stage_retrieval_accuracy(demos[:1], labels[:1], 5)

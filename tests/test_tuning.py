@@ -125,3 +125,118 @@ def test_bad_prompt_index(policy, tiny_frames):
         tune_prompts(policy, tiny_frames, np.zeros(3, dtype=np.int64), 1, progress=False)
     with pytest.raises(ValueError, match="0..0"):
         tune_prompts(policy, tiny_frames, np.ones(len(tiny_frames), dtype=np.int64), 1, progress=False)
+
+
+def test_first_logged_step_pairs_base_and_prompted_loss(policy, tiny_frames):
+    """At step 1 the prompt is still zero, so the prompted and base loss of the same batch are equal."""
+    index = np.zeros(len(tiny_frames), dtype=np.int64)
+    cfg = TuneConfig(steps=3, batch_size=4, warmup_steps=1, log_every=1, lr=1e-1)
+    res = tune_prompts(policy, tiny_frames, index, 1, cfg, progress=False)
+    assert res.log[0]["loss"] == res.log[0]["base_loss"]
+    assert res.log[-1]["loss"] != res.log[-1]["base_loss"]  # the prompt has moved since
+
+
+def test_balanced_batches_draw_groups_uniformly():
+    from mapvla.offline.tuning import _Sampler
+
+    groups = np.array([0] * 90 + [1] * 9 + [2])  # very unequal group sizes
+    s = _Sampler(len(groups), groups)
+    idx = np.concatenate([s(64, torch.Generator().manual_seed(i)) for i in range(100)])
+    freq = np.bincount(groups[idx], minlength=3) / len(idx)
+    assert np.all(np.abs(freq - 1 / 3) < 0.03), freq
+    assert set(idx[groups[idx] == 2]) == {99}
+    plain = _Sampler(len(groups), None)
+    idx = np.concatenate([plain(64, torch.Generator().manual_seed(i)) for i in range(100)])
+    assert abs(np.mean(groups[idx] == 0) - 0.9) < 0.03
+
+
+def test_heldout_selection_never_ends_above_base(policy, tiny_frames):
+    """With select='heldout' every prompt is taken at its lowest held-out loss (step 0 = the base)."""
+    from conftest import synthetic_episodes
+
+    lay = PromptLayout("stage", (2, 2))
+    frames = shifted_frames(tiny_frames, stage=1, shift=0.8)
+    held = shifted_frames(
+        FrameSet.from_episodes(synthetic_episodes(2, seed=9), policy.config.image_size, policy.config.cameras),
+        stage=1,
+        shift=0.8,
+    )
+    cfg = TuneConfig(steps=40, batch_size=8, lr=3e-2, warmup_steps=2, eval_every=10, select="heldout")
+    res = tune_prompts(
+        policy,
+        frames,
+        lay.index(frames.task, frames.stages),
+        lay.num_prompts,
+        cfg,
+        progress=False,
+        heldout=held,
+        heldout_index=lay.index(held.task, held.stages),
+    )
+    assert res.eval_on == "heldout" and [e["step"] for e in res.eval_log] == [0, 10, 20, 30, 40]
+    for p, r in enumerate(res.report):
+        if r["eval_frames"] == 0:
+            continue
+        curve = [e["per_prompt"][p] for e in res.eval_log]
+        assert r["step"] == [0, 10, 20, 30, 40][int(np.argmin(curve))]
+        assert r["prompted_loss"] == pytest.approx(min(curve), rel=1e-5)
+        assert r["prompted_loss"] <= r["base_loss"]
+    # the shifted stage is learnt: its prompts clearly beat the base on held-out frames
+    shifted = [r for r in res.report if r["prompt"] in (1, 3) and r["eval_frames"]]
+    assert shifted and all(r["rel_change"] < -0.1 for r in shifted), shifted
+    with pytest.raises(ValueError, match="needs held-out frames"):
+        tune_prompts(policy, frames, lay.index(frames.task, frames.stages), lay.num_prompts, cfg, progress=False)
+
+
+def test_prompt_bound_holds_per_token(policy, tiny_frames):
+    from mapvla.offline.tuning import token_norms
+
+    index = np.zeros(len(tiny_frames), dtype=np.int64)
+    cfg = TuneConfig(steps=15, batch_size=8, lr=0.2, warmup_steps=1, prompt_bound=0.05)
+    res = tune_prompts(policy, tiny_frames, index, 1, cfg, progress=False)
+    limit = torch.from_numpy(0.05 * token_norms(None, policy, tiny_frames))
+    norms = res.prompts[0].norm(dim=-1)
+    assert torch.all(norms <= limit + 1e-6)
+    assert torch.any(norms > 0.9 * limit)  # the bound is active, not trivially met
+    free = tune_prompts(
+        policy, tiny_frames, index, 1, TuneConfig(**{**cfg.__dict__, "prompt_bound": 0.0}), progress=False
+    )
+    assert torch.any(free.prompts[0].norm(dim=-1) > limit + 1e-3)
+    assert set(res.norms) == {"image", "language"} and res.norms["image"]["base_token_norm"] > 0
+
+
+def test_tune_config_errors():
+    with pytest.raises(ValueError, match="TuneConfig.balance is 'tasks'"):
+        TuneConfig(balance="tasks")
+    with pytest.raises(ValueError, match="TuneConfig.prompt_bound must be >= 0"):
+        TuneConfig(prompt_bound=-1.0)
+
+
+def test_build_writes_tuning_report_with_heldout(policy, tmp_path):
+    import json
+
+    from conftest import synthetic_episodes
+    from mapvla.offline.build import MemoryConfig, build_memory, granularity_seed
+
+    eps = synthetic_episodes(n_episodes=4)
+    held = synthetic_episodes(n_episodes=2, seed=3)
+    for i, ep in enumerate(held):
+        ep.episode_index = 100 + i
+    cfg = MemoryConfig(epsilon=0.05, window=4, tune=TuneConfig(steps=6, batch_size=8, warmup_steps=1, eval_every=3))
+    build_memory(policy, eps, tmp_path, cfg, progress=False, heldout=held)
+    rep = json.loads((tmp_path / "tuning_report.json").read_text())
+    assert rep["eval_on"] == "heldout" and rep["heldout_episodes"] == [100, 101]
+    assert set(rep["granularities"]) == {"stage", "task", "universal"}
+    stage = rep["granularities"]["stage"]
+    assert [(p["task"], p["stage"]) for p in stage["prompts"]][:1] == [(stage["prompts"][0]["task"], 0)]
+    for p in stage["prompts"]:
+        assert {"base_loss", "prompted_loss", "rel_change", "step", "frames", "eval_frames"} <= set(p)
+        if p["eval_frames"]:
+            assert p["rel_change"] == pytest.approx(p["prompted_loss"] / p["base_loss"] - 1)
+    assert sum(p["frames"] for p in stage["prompts"]) == sum(len(e) for e in eps)
+    log = json.loads((tmp_path / "tuning_log.json").read_text())
+    seeds = [log[g]["seed"] for g in ("universal", "task", "stage")]
+    assert seeds == [granularity_seed(0, g) for g in ("universal", "task", "stage")] and len(set(seeds)) == 3
+    # the three granularities do not share batches: their step-1 base losses differ
+    assert len({log[g]["log"][0]["base_loss"] for g in log}) == 3
+    with pytest.raises(ValueError, match="both memory and held-out"):
+        build_memory(policy, eps, tmp_path / "x", cfg, progress=False, heldout=eps[:1])

@@ -34,45 +34,63 @@ def _policy_train_args(p: argparse.ArgumentParser) -> None:
     add_dataclass_args(p, TrainConfig, "train")
 
 
-def cmd_train(a: argparse.Namespace) -> None:
+def _open_dataset(path: str):
+    """Open a dataset folder, or answer in one line what it is not and which command makes one."""
     from mapvla.data.lerobot import open_dataset
-    from mapvla.experiments.pipeline import select_episodes
+
+    if not Path(path).exists():
+        raise UserError(
+            f"--data {path}: no such folder; make a dataset with: mapvla collect --tasks 0 1 2 3 4 5 6 7 8 9 "
+            f"--demos-per-task 40 --workers 2 --out {path}"
+        )
+    return open_dataset(path)
+
+
+def cmd_train(a: argparse.Namespace) -> None:
+    from mapvla.experiments.pipeline import training_split
     from mapvla.policies.pi0tiny.configuration import Pi0TinyConfig
     from mapvla.policies.pi0tiny.training import TrainConfig, train_policy
 
     pcfg = dataclass_from_args(Pi0TinyConfig, a, "policy")
     tcfg = dataclass_from_args(TrainConfig, a, "train")
-    ds = open_dataset(a.data)
+    ds = _open_dataset(a.data)
     tasks = tuple(a.tasks) if a.tasks else tuple(sorted({m.task_id for m in ds.iter_meta()}))
-    ids = select_episodes(ds, tasks, a.demos_per_task)
+    split = training_split(ds, tasks, a.demos_per_task, a.holdout_per_task)
+    ids = list(split.train_ids)
     frames = ds.load_frames(ids, image_size=pcfg.image_size, cameras=pcfg.cameras, progress=True)
+    heldout = None
+    if tcfg.eval_every > 0:
+        if not split.heldout_ids:
+            raise UserError("--train.eval_every needs held-out demonstrations: give --holdout-per-task >= 1")
+        heldout = ds.load_frames(list(split.heldout_ids), image_size=pcfg.image_size, cameras=pcfg.cameras)
     info = {
         "dataset": str(Path(a.data)),
         "episodes": len(ids),
         "frames": len(frames),
         "tasks": list(tasks),
         "demos_per_task": a.demos_per_task,
+        "split": split.to_dict(),
         "command": a.command_line,
     }
-    train_policy(frames, a.out, pcfg, tcfg, resume=not a.no_resume, extra_info=info)
+    train_policy(frames, a.out, pcfg, tcfg, resume=not a.no_resume, extra_info=info, heldout=heldout)
     print(f"checkpoint: {Path(a.out) / 'checkpoint'}")
 
 
 def cmd_build_memory(a: argparse.Namespace) -> None:
-    from mapvla.data.lerobot import open_dataset
-    from mapvla.experiments.pipeline import select_episodes
+    from mapvla.experiments.pipeline import training_split
     from mapvla.offline.build import MemoryConfig, build_memory
     from mapvla.policies import load_policy
 
     mcfg = dataclass_from_args(MemoryConfig, a, "memory")
     policy = load_policy(a.policy, device="cpu")
-    ds = open_dataset(a.data)
+    ds = _open_dataset(a.data)
     tasks = tuple(a.tasks) if a.tasks else tuple(sorted({m.task_id for m in ds.iter_meta()}))
-    ids = select_episodes(ds, tasks, a.demos_per_task)
-    episodes = [ds.episode(i, images=True, image_size=policy.config.image_size) for i in ids]
-    lib = build_memory(
-        policy, episodes, a.out, mcfg, extra_settings={"dataset": str(a.data), "command": a.command_line}
-    )
+    split = training_split(ds, tasks, a.demos_per_task, a.holdout_per_task)
+    size = policy.config.image_size
+    episodes = [ds.episode(i, images=True, image_size=size) for i in split.train_ids]
+    heldout = [ds.episode(i, images=True, image_size=size) for i in split.heldout_ids]
+    settings = {"dataset": str(a.data), "command": a.command_line, "split": split.to_dict()}
+    lib = build_memory(policy, episodes, a.out, mcfg, extra_settings=settings, heldout=heldout or None)
     print(
         f"memory library: {a.out} ({len(lib.tasks)} tasks, prompts: "
         + ", ".join(f"{g} {tuple(p.shape)}" for g, p in lib.prompts.items())
@@ -121,6 +139,9 @@ def cmd_report(a: argparse.Namespace) -> None:
 
         diag = library_diagnostics(a.library)
         extra = {"diagnostics": diag, "diagnostics_markdown": diagnostics_markdown(diag)}
+        tuning = Path(a.library) / "tuning_report.json"
+        if tuning.exists():
+            extra["tuning_report"] = json.loads(tuning.read_text(encoding="utf-8"))
     write_report(a.out, sections, a.command_line, extra=extra)
     print(f"report: {Path(a.out) / 'report.md'}")
 
@@ -305,6 +326,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="run folder (checkpoint/, train_state/, log.jsonl, loss.png)")
     s.add_argument("--tasks", type=int, nargs="*", help="benchmark task ids to train on (default: all)")
     s.add_argument("--demos-per-task", type=int, default=None, help="first N demos of each task (few-shot)")
+    s.add_argument(
+        "--holdout-per-task", type=int, default=4, help="last N demos of each task held out (0: none; held-out loss)"
+    )
     s.add_argument("--no-resume", action="store_true", help="start over even if the run folder has a state")
     _policy_train_args(s)
     s.set_defaults(func=cmd_train)
@@ -315,6 +339,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="memory library folder")
     s.add_argument("--tasks", type=int, nargs="*")
     s.add_argument("--demos-per-task", type=int, default=None)
+    s.add_argument(
+        "--holdout-per-task", type=int, default=4, help="last N demos of each task held out of tuning (its eval)"
+    )
     from mapvla.offline.build import MemoryConfig
 
     add_dataclass_args(s, MemoryConfig, "memory")

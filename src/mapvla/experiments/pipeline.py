@@ -42,6 +42,7 @@ class RunConfig:
     collect_seed: int = 0
     image_size: int = 128
     workers: int = 2
+    holdout_per_task: int = 4  # demos per task that no training and no prompt tuning sees (held-out losses)
     backend: str = "process"  # where evaluation and collection workers run: process, inline or ray
     ray_address: str | None = None  # backend ray: None starts a local Ray for the run; else a cluster address
     policy_checkpoint: str | None = None  # an existing base policy; None: train into <workdir>/policy
@@ -52,6 +53,10 @@ class RunConfig:
     experiments: tuple[str, ...] = ("main", "perturbations", "fewshot")
     main_modes: tuple[str, ...] = ABLATION_MODES
     main: Protocol = field(default_factory=lambda: Protocol(trials=10, seeds=(7, 8, 9)))
+    # extra variants run into the main folder on their own (smaller) protocol; they pair with the main run's
+    # episodes on the same (task, init state, seed)
+    ablation_modes: tuple[str, ...] = ()
+    ablation: Protocol = field(default_factory=lambda: Protocol(trials=20, seeds=(7,)))
     perturbations: tuple[str, ...] = PERTURBATIONS
     perturbation_protocol: Protocol = field(default_factory=lambda: Protocol(trials=10, seeds=(7,)))
     fewshot: tuple[int, ...] = (10, 20)
@@ -60,8 +65,23 @@ class RunConfig:
     report: str | None = None  # report folder; None: <workdir>/report
 
 
+#: The ten-task experiment at this machine's size: a generalist base on all ten tasks (held-out demos for
+#: choosing its checkpoint and the prompts' steps), main table on openpi's protocol (50 init states, seed 7),
+#: the ablation on 20 init states, the perturbations on 5 and the few-shot base (10 demos per task) on 20.
+DEFAULT_RUN = RunConfig(
+    train=TrainConfig(steps=36000, warmup_steps=1000, eval_every=2000, select="heldout", checkpoint_every=1000),
+    memory=MemoryConfig(tune=TuneConfig(select="heldout", eval_every=250)),
+    main_modes=("base", "mapvla"),
+    main=Protocol(trials=50, seeds=(7,)),
+    ablation_modes=("universal", "task", "stage"),
+    ablation=Protocol(trials=20, seeds=(7,)),
+    perturbation_protocol=Protocol(trials=5, seeds=(7,)),
+    fewshot=(10,),
+    fewshot_protocol=Protocol(trials=20, seeds=(7,)),
+)
+
 PRESETS: dict[str, RunConfig] = {
-    "default": RunConfig(),
+    "default": DEFAULT_RUN,
     "full": RunConfig(
         workdir="runs/full",
         main=Protocol(trials=50, seeds=(7, 8, 9)),
@@ -129,25 +149,50 @@ def select_episodes(dataset, tasks: tuple[int, ...], per_task: int | None) -> li
     return ids
 
 
+def training_split(dataset, tasks: tuple[int, ...], per_task: int | None, holdout_per_task: int):
+    """The demonstrations training and prompt tuning use, and the held-out ones that neither ever sees.
+
+    The held-out demos are fixed per task (the last ``holdout_per_task`` in dataset order, see
+    :func:`mapvla.experiments.splits.split_episodes`), whatever ``per_task`` is: a few-shot run (the first
+    ``per_task`` of the remaining demos) is measured on the same held-out demos as the full run."""
+    from mapvla.experiments.splits import split_episodes
+
+    wanted = set(select_episodes(dataset, tasks, None))
+    split = split_episodes([m for m in dataset.iter_meta() if m.episode_index in wanted], holdout_per_task)
+    if per_task is not None:
+        train = set(split.train_ids)
+        keep = [i for t in tasks for i in [j for j in dataset.episodes_for_task(task_id=t) if j in train][:per_task]]
+        split = dataclasses.replace(split, train_ids=tuple(keep))
+    return split
+
+
 def ensure_policy(cfg: RunConfig, dataset, out: Path, per_task: int | None = None) -> Path:
     """Train (or resume training) the base policy; returns the checkpoint folder."""
     from mapvla.policies.pi0tiny.training import train_policy
 
-    ck = out / "checkpoint"
+    # with held-out selection the policy is the checkpoint of the lowest held-out loss
+    ck = out / ("checkpoint_best" if cfg.train.select == "heldout" else "checkpoint")
     state = out / "train_state" / "train_state.json"
     if ck.exists() and state.exists() and json.loads(state.read_text())["step"] >= cfg.train.steps:
         return ck
-    ids = select_episodes(dataset, cfg.tasks, per_task)
+    split = training_split(dataset, cfg.tasks, per_task, cfg.holdout_per_task)
+    ids = list(split.train_ids)
     log(f"loading {len(ids)} episodes at {cfg.policy.image_size}px for training")
     frames = dataset.load_frames(ids, image_size=cfg.policy.image_size, cameras=cfg.policy.cameras, progress=True)
+    heldout = None
+    if cfg.train.eval_every > 0 and split.heldout_ids:
+        heldout = dataset.load_frames(
+            list(split.heldout_ids), image_size=cfg.policy.image_size, cameras=cfg.policy.cameras
+        )
     log(f"training the base policy on {len(frames)} frames into {out}")
     info = {
         "dataset": str(dataset.root),
         "episodes": len(ids),
         "frames": len(frames),
         "demos_per_task": per_task,
+        "split": split.to_dict(),
     }
-    train_policy(frames, out, cfg.policy, cfg.train, extra_info=info)
+    train_policy(frames, out, cfg.policy, cfg.train, extra_info=info, heldout=heldout)
     return ck
 
 
@@ -164,15 +209,18 @@ def ensure_library(cfg: RunConfig, dataset, policy_ck: Path, out: Path, per_task
                 return out
         except LibraryError as e:
             log(f"rebuilding the memory library: {e}")
-    ids = select_episodes(dataset, cfg.tasks, per_task)
-    log(f"building the memory library from {len(ids)} episodes into {out}")
-    episodes = [dataset.episode(i, images=True, image_size=policy.config.image_size) for i in ids]
+    split = training_split(dataset, cfg.tasks, per_task, cfg.holdout_per_task)
+    log(f"building the memory library from {len(split.train_ids)} episodes into {out}")
+    size = policy.config.image_size
+    episodes = [dataset.episode(i, images=True, image_size=size) for i in split.train_ids]
+    heldout = [dataset.episode(i, images=True, image_size=size) for i in split.heldout_ids]
     build_memory(
         policy,
         episodes,
         out,
         cfg.memory,
-        extra_settings={"dataset": str(dataset.root), "demos_per_task": per_task},
+        extra_settings={"dataset": str(dataset.root), "demos_per_task": per_task, "split": split.to_dict()},
+        heldout=heldout or None,
     )
     return out
 
@@ -207,6 +255,18 @@ def run(cfg: RunConfig, command: str | None = None) -> dict:
             backend=cfg.backend,
             ray_address=cfg.ray_address,
         )
+        if cfg.ablation_modes:
+            variants = [Variant(m, str(policy_ck), m, str(library)) for m in cfg.ablation_modes]
+            ablation_protocol = _with_tasks(cfg.ablation, cfg.tasks)
+            log(f"evaluating the ablation {[v.name for v in variants]}: {ablation_protocol.describe()}")
+            evaluate(
+                variants,
+                ablation_protocol,
+                work / "eval" / "main",
+                workers=cfg.workers,
+                backend=cfg.backend,
+                ray_address=cfg.ray_address,
+            )
         sections["main"] = work / "eval" / "main"
     if "fewshot" in cfg.experiments:
         variants = []
@@ -251,6 +311,8 @@ def run(cfg: RunConfig, command: str | None = None) -> dict:
 
         extra["diagnostics"] = library_diagnostics(library)
         extra["diagnostics_markdown"] = diagnostics_markdown(extra["diagnostics"])
+        if (Path(library) / "tuning_report.json").exists():
+            extra["tuning_report"] = json.loads((Path(library) / "tuning_report.json").read_text(encoding="utf-8"))
     if cfg.videos and "main" in cfg.experiments:
         from mapvla.experiments.diagnostics import record_videos
 

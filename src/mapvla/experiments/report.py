@@ -364,6 +364,43 @@ def machine() -> str:
     return machine_description()
 
 
+def tuning_report_markdown(rep: dict) -> str:
+    """The prompt-tuning table from a library's ``tuning_report.json``: per granularity, the frame-weighted
+    base and prompted flow-matching loss on the evaluation frames (held-out demos where there are some),
+    how many prompts beat the base, and the prompt norms against the prefix-token norms."""
+    on = rep.get("eval_on", "train")
+    where = "held-out demonstrations" if on == "heldout" else "the tuning frames (no held-out demos)"
+    lines = [
+        f"Prompt tuning, measured on {where} with fixed noise and flow time (`tuning_report.json`):",
+        "",
+        "| Granularity | prompts | base loss | prompted loss | change | prompts below base | "
+        "prompt / token norm (image, language) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for g in ("universal", "task", "stage"):
+        r = rep.get("granularities", {}).get(g)
+        if not r:
+            continue
+        rows = [
+            x for x in r.get("prompts", []) if x.get("base_loss") is not None and x.get("prompted_loss") is not None
+        ]
+        below = sum(x["prompted_loss"] < x["base_loss"] for x in rows)
+        m = r.get("mean") or {}
+        norms = r.get("norms") or {}
+        ratio = ", ".join(
+            f"{norms[k]['ratio']:.2f}" if norms.get(k, {}).get("ratio") is not None else "–"
+            for k in ("image", "language")
+        )
+        change = m.get("rel_change")
+        lines.append(
+            f"| {g} | {len(r.get('prompts', []))} | "
+            + (f"{m['base_loss']:.4f} | {m['prompted_loss']:.4f} | " if m else "– | – | ")
+            + (f"{100 * change:+.1f}% | " if change is not None else "– | ")
+            + f"{below}/{len(rows)} | {ratio} |"
+        )
+    return "\n".join(lines)
+
+
 def write_report(
     out_dir: str | os.PathLike,
     sections: dict[str, str | os.PathLike],
@@ -527,6 +564,8 @@ def write_report(
         md += ["![few-shot](fewshot.png)", ""]
         data["sections"]["fewshot"] = _section_json(sec)
 
+    if extra.get("tuning_report"):
+        blocks.setdefault(7, ["## 7. Diagnostics", ""]).extend([tuning_report_markdown(extra["tuning_report"]), ""])
     if extra.get("diagnostics_markdown"):
         blocks.setdefault(7, ["## 7. Diagnostics", ""]).extend([extra["diagnostics_markdown"], ""])
     if extra.get("videos"):

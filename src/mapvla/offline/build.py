@@ -5,27 +5,36 @@ midpoints, align every demonstration to it (DTW) to label every frame with a sta
 prompts of the requested granularities (``stage`` for MAP-VLA; ``task`` and ``universal`` for the
 ablation) with the frozen policy's own loss, and store everything as a :class:`MemoryLibrary`.
 
-Tuning is checkpointed under ``<out>/tuning/<granularity>/``; re-running the build resumes it.
+Held-out demonstrations (``heldout=``) are never tuned on: they get stage labels by DTW alignment to
+their task's reference (the same transfer every memory demonstration gets) and are the frames each
+prompt's loss is evaluated on, beside the base policy's loss on the same fixed noise and time.
+``tuning_report.json`` beside the library holds that evaluation per task, stage and granularity.
+
+Tuning is checkpointed under ``<out>/tuning/<granularity>/``; re-running the build resumes it. Each
+granularity is tuned with its own seed (:func:`granularity_seed`), so their batches and draws differ and
+their losses do not co-move by construction.
 """
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from mapvla.data.episode import Episode
 from mapvla.data.frames import FrameSet
+from mapvla.offline.alignment import align_labels
 from mapvla.offline.library import MemoryLibrary, TaskMemory
 from mapvla.offline.prompts import GRANULARITIES, PromptLayout
 from mapvla.offline.task_segmentation import segment_task
 from mapvla.offline.tuning import PrefixCache, TuneConfig, tune_prompts
 from mapvla.policies.base import VLAPolicy
+from mapvla.shared.errors import InputError
 from mapvla.shared.features import DEFAULT_RETRIEVAL_FEATURES, DEFAULT_SEGMENTATION_FEATURES, StateFeatures
+from mapvla.shared.io import write_json
 
 
 @dataclass(frozen=True)
@@ -109,6 +118,44 @@ def segment_tasks(episodes: Sequence[Episode], config: MemoryConfig) -> list[Tas
     return tasks
 
 
+def granularity_seed(seed: int, granularity: str) -> int:
+    """The tuning seed of one granularity: ``seed + 1000 * position`` in :data:`GRANULARITIES`."""
+    return int(seed) + 1000 * GRANULARITIES.index(granularity)
+
+
+def label_heldout(
+    tasks: Sequence[TaskMemory], heldout: Sequence[Episode], config: MemoryConfig
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Task position and stage labels of every held-out episode, aligned to its task's reference."""
+    keys = [t.key for t in tasks]
+    pos, labels = [], []
+    for ep in heldout:
+        key = task_key(ep)
+        if key not in keys:
+            raise InputError(
+                f"held-out episode {ep.episode_index}: task {key!r} is not among the memory's tasks {keys}"
+            )
+        ep.validate(f"held-out episode {ep.episode_index}")
+        t = keys.index(key)
+        task = tasks[t]
+        feat = config.segmentation_features
+        ref_states = task.states[task.reference].astype(np.float64)
+        ref = feat.apply(ref_states, f"task {key!r} reference")
+        demo = feat.apply(ep.states.astype(np.float64), f"held-out episode {ep.episode_index}")
+        pos.append(t)
+        labels.append(align_labels(demo, ref, task.labels[task.reference], band=config.band))
+    return np.asarray(pos, dtype=np.int64), labels
+
+
+def prompt_names(layout: PromptLayout, tasks: Sequence[TaskMemory]) -> list[dict]:
+    """What each prompt row of ``layout`` stands for: ``{"task": key or None, "stage": k or None}``."""
+    if layout.granularity == "universal":
+        return [{"task": None, "stage": None}]
+    if layout.granularity == "task":
+        return [{"task": t.key, "stage": None} for t in tasks]
+    return [{"task": t.key, "stage": k} for t in tasks for k in range(t.num_stages)]
+
+
 def build_memory(
     policy: VLAPolicy,
     episodes: Sequence[Episode],
@@ -117,17 +164,31 @@ def build_memory(
     frames: FrameSet | None = None,
     progress: bool = True,
     extra_settings: dict | None = None,
+    heldout: Sequence[Episode] | None = None,
 ) -> MemoryLibrary:
-    """Build (or resume building) the memory library for ``policy`` from ``episodes`` (with images)."""
+    """Build (or resume building) the memory library for ``policy`` from ``episodes`` (with images).
+
+    ``heldout`` episodes (with images; tasks among ``episodes``' tasks) are the evaluation frames of
+    prompt tuning; ``TuneConfig.select="heldout"`` needs them. Writes ``library.*``, ``tuning_log.json``
+    and ``tuning_report.json`` in ``out_dir``.
+    """
     out = Path(out_dir)
+    heldout = list(heldout or [])
+    if config.tune.select == "heldout" and not heldout:
+        raise InputError("TuneConfig.select='heldout' needs held-out demonstrations (build_memory(..., heldout=...))")
+    mine = {ep.episode_index for ep in episodes}
+    both = sorted(mine & {ep.episode_index for ep in heldout})
+    if both:
+        raise InputError(f"episodes {both[:10]} are both memory and held-out demonstrations")
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     grouped = group_by_task(episodes)
     ordered = [ep for eps in grouped.values() for ep in eps]
     tasks = segment_tasks(ordered, config)
     t_seg = time.time() - t0
+    size, cams = policy.config.image_size, policy.config.cameras  # type: ignore[attr-defined]
     if frames is None:
-        frames = FrameSet.from_episodes(ordered, policy.config.image_size, policy.config.cameras)  # type: ignore[attr-defined]
+        frames = FrameSet.from_episodes(ordered, size, cams)
     if len(frames.episode_ids) != len(ordered) or any(
         a != b.episode_index for a, b in zip(frames.episode_ids, ordered, strict=True)
     ):
@@ -138,30 +199,54 @@ def build_memory(
     frame_task = ep_task[frames.episode]
     frame_stage = np.concatenate(ep_labels)
     assert len(frame_stage) == len(frames)
-
     stages_per_task = tuple(t.num_stages for t in tasks)
-    prompts, tune_log = {}, {}
+    # batches are balanced over (task, stage) groups whatever the granularity
+    frame_group = PromptLayout("stage", stages_per_task).index(frame_task, frame_stage)
+
+    ho_frames = ho_task = ho_stage = None
+    if heldout:
+        ho_pos, ho_labels = label_heldout(tasks, heldout, config)
+        ho_frames = FrameSet.from_episodes(heldout, size, cams)
+        ho_task, ho_stage = ho_pos[ho_frames.episode], np.concatenate(ho_labels)
+
+    prompts, tune_log, report = {}, {}, {}
     cache = (
         PrefixCache(policy, frames, dtype=config.tune.cache_dtype, progress=progress)
         if config.tune.cache_prefix
         else None
     )
+    ho_cache = (
+        PrefixCache(policy, ho_frames, dtype=config.tune.cache_dtype, progress=progress)
+        if config.tune.cache_prefix and ho_frames is not None
+        else None
+    )
     for g in config.granularities:
         lay = PromptLayout(g, stages_per_task)
-        index = lay.index(frame_task, frame_stage)
+        tcfg = replace(config.tune, seed=granularity_seed(config.tune.seed, g))
         res = tune_prompts(
             policy,
             frames,
-            index,
+            lay.index(frame_task, frame_stage),
             lay.num_prompts,
-            config.tune,
+            tcfg,
             out_dir=out / "tuning" / g,
             desc=f"tune {g} prompts ({lay.num_prompts})",
             progress=progress,
             cache=cache,
+            groups=frame_group,
+            heldout=ho_frames,
+            heldout_index=None if ho_frames is None else lay.index(ho_task, ho_stage),
+            heldout_cache=ho_cache,
         )
         prompts[g] = res.prompts
-        tune_log[g] = {"num_prompts": lay.num_prompts, "seconds": round(res.seconds, 1), "log": res.log}
+        tune_log[g] = {
+            "num_prompts": lay.num_prompts,
+            "seed": tcfg.seed,
+            "seconds": round(res.seconds, 1),
+            "log": res.log,
+            "eval_log": res.eval_log,
+        }
+        report[g] = granularity_report(res, prompt_names(lay, tasks))
     settings = {
         "epsilon": config.epsilon,
         "reference_rule": config.reference_rule,
@@ -175,9 +260,38 @@ def build_memory(
         "tune": asdict(config.tune),
         "segmentation_seconds": round(t_seg, 2),
         "frames": len(frames),
+        "heldout_episodes": [ep.episode_index for ep in heldout],
     }
     settings.update(extra_settings or {})
     lib = MemoryLibrary(fingerprint=policy.fingerprint(), settings=settings, tasks=tasks, prompts=prompts)
     lib.save(out)
-    (out / "tuning_log.json").write_text(json.dumps(tune_log, indent=1), encoding="utf-8")
+    write_json(out / "tuning_log.json", tune_log, indent=1)
+    write_json(
+        out / "tuning_report.json",
+        {
+            "eval_on": "heldout" if heldout else "train",
+            "heldout_episodes": [ep.episode_index for ep in heldout],
+            "tune": asdict(config.tune),
+            "granularities": report,
+        },
+    )
     return lib
+
+
+def granularity_report(res, names: list[dict]) -> dict:
+    """One granularity's part of ``tuning_report.json``: every prompt's losses and a frame-weighted mean."""
+    rows = [dict(n, **r) for n, r in zip(names, res.report, strict=True)]
+    ok = [r for r in rows if r["base_loss"] is not None and r["prompted_loss"] is not None]
+    w = np.array([r["eval_frames"] for r in ok], dtype=np.float64)
+    mean = None
+    if ok and w.sum() > 0:
+        b = float(np.dot(w, [r["base_loss"] for r in ok]) / w.sum())
+        p = float(np.dot(w, [r["prompted_loss"] for r in ok]) / w.sum())
+        mean = {"base_loss": b, "prompted_loss": p, "rel_change": p / b - 1.0 if b else None}
+    return {
+        "eval_on": res.eval_on,
+        "steps": res.steps,
+        "mean": mean,
+        "prompts": rows,
+        "norms": res.norms,
+    }

@@ -1,9 +1,34 @@
 """Prompt tuning: optimise soft prompts with the frozen policy's own flow-matching loss (the paper's Eq. 3).
 
 Only the prompt bank receives gradients; the policy is put in eval mode with ``requires_grad=False`` and is
-never stepped, so its weights stay bit-identical. All prompts are tuned in one run: each frame carries the
-index of its prompt (by stage label, task, or the single universal prompt), and the loss of a batch is the
-mean of its samples' losses, so prompt ``V_k`` is optimised on exactly the frames of stage ``k``.
+never stepped, so its weights stay bit-identical. All prompts of one granularity are tuned in one run:
+each frame carries the index of its prompt (by stage label, task, or the single universal prompt), and
+the loss of a batch is the mean of its samples' losses, so prompt ``V_k`` is optimised on exactly the
+frames of stage ``k`` (the prompt is added to the prefix, ``P_k = P_base + V_k``, nothing else changes).
+
+What makes the signal measurable and strong enough:
+
+- **The base loss beside the prompted loss.** Every step also evaluates the frozen policy without a
+  prompt on the same batch, noise and flow time (no gradient), so the log shows ``base_loss`` and
+  ``loss`` as a paired difference rather than two noisy numbers.
+- **Several flow draws per frame** (``flow_samples``), as policy training does, at the cost of one
+  prefix pass per frame.
+- **Batches balanced across stages** (``balance="stage"``): a batch draws its (task, stage) groups
+  uniformly, then a frame within the group, so a short stage (a grasp) gets as many samples as a long
+  transport and its prompt learns at the same pace.
+- **Evaluation with fixed draws.** Every ``eval_every`` steps and at the end, each prompt's loss is
+  measured on its evaluation frames (held-out demonstrations when given, else training frames) with
+  noise and time fixed once from ``eval_seed``, beside the base loss on the very same draws.
+  ``select="heldout"`` keeps each prompt at the step of its lowest held-out loss (step 0 is the zero
+  prompt, i.e. the base policy, so a prompt that never helps stays at zero). Prompts are separate
+  parameters with separate gradients, so selecting each at its own step is the same as stopping each
+  at its own step.
+- **A norm bound, as an option** (``prompt_bound``): the language tokens of the built-in policy are
+  about an order of magnitude smaller than its image tokens, so an unconstrained prompt can swamp the
+  instruction at no cost in image tokens. With ``prompt_bound > 0`` every token of every prompt is
+  projected after each step onto ``||V_j|| <= prompt_bound * n_j``, ``n_j`` being the mean norm of the
+  base prefix token ``j`` it is added to (measured on the training frames). The measured norms are
+  recorded either way (:func:`norm_summary`).
 
 Because the policy is frozen and the tuning batches carry no augmentation, ``P_base`` of a frame is a fixed
 tensor: with ``cache_prefix`` it is computed once for every frame and reused (bit-identical to recomputing
@@ -13,24 +38,30 @@ it), which skips the vision encoder in every step.
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from mapvla.data.frames import FrameSet
 from mapvla.offline.prompts import SoftPromptBank
 from mapvla.policies.base import PrefixEmbedding, VLAPolicy, config_hash
+from mapvla.shared.errors import InputError
+from mapvla.shared.train_state import check_meta, has_run_state, load_run_state, save_run_state
+
+BALANCE = ("stage", "none")
+SELECT = ("last", "heldout")
+STATE_NAME = "tune_state"
 
 
 @dataclass(frozen=True)
 class TuneConfig:
+    """Prompt tuning settings (see the module docstring for what each does)."""
+
     steps: int = 3000
     batch_size: int = 32
     lr: float = 3e-3
@@ -38,19 +69,58 @@ class TuneConfig:
     warmup_steps: int = 100
     init_std: float = 0.0
     seed: int = 0
+    flow_samples: int = 4  # (noise, time) draws per frame and step
+    balance: str = "stage"  # "stage": (task, stage) groups drawn uniformly; "none": frames drawn uniformly
+    log_base: bool = True  # also compute the base loss on every batch (same noise and time)
+    eval_every: int = 0  # steps between evaluations with fixed draws (0: at the end only)
+    eval_frames: int = 256  # evaluation frames per prompt, at most (evenly spaced)
+    eval_flow_samples: int = 4
+    eval_seed: int = 0
+    select: str = "last"  # "heldout": each prompt kept at its lowest held-out loss
+    prompt_bound: float = 0.0  # > 0: ||V_j|| <= prompt_bound * mean ||P_base_j|| per token j (0: unbounded)
     cache_prefix: bool = True
     cache_dtype: str = "float32"  # "float16" halves the cache for large prefixes
     checkpoint_every: int = 500
     log_every: int = 50
     num_threads: int | None = None
 
+    def __post_init__(self) -> None:
+        if self.balance not in BALANCE:
+            raise InputError(f"TuneConfig.balance is {self.balance!r}; choose one of {BALANCE}")
+        if self.select not in SELECT:
+            raise InputError(f"TuneConfig.select is {self.select!r}; choose one of {SELECT}")
+        for name in ("steps", "batch_size", "flow_samples", "eval_frames", "eval_flow_samples", "log_every"):
+            if getattr(self, name) < 1:
+                raise InputError(f"TuneConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("eval_every", "warmup_steps", "checkpoint_every"):
+            if getattr(self, name) < 0:
+                raise InputError(f"TuneConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.lr <= 0:
+            raise InputError(f"TuneConfig.lr must be > 0, got {self.lr}")
+        if self.prompt_bound < 0:
+            raise InputError(f"TuneConfig.prompt_bound must be >= 0 (0: unbounded), got {self.prompt_bound}")
+        if self.cache_dtype not in ("float32", "float16", "bfloat16"):
+            raise InputError(f"TuneConfig.cache_dtype is {self.cache_dtype!r}; choose float32, float16 or bfloat16")
+
 
 @dataclass
 class TuneResult:
-    prompts: torch.Tensor  # (P, m, d)
+    """``prompts`` (P, m, d) as selected (``select``); ``last`` the prompts at the last step.
+
+    ``report[p]`` is prompt ``p``'s evaluation: ``base_loss`` and ``prompted_loss`` on the same fixed draws,
+    ``rel_change`` (prompted / base - 1), ``step`` (the step the prompt is taken from), ``frames``
+    (training frames) and ``eval_frames``. ``eval_on`` says whether those are held-out or training frames.
+    """
+
+    prompts: torch.Tensor
     log: list[dict]
     seconds: float
     steps: int
+    last: torch.Tensor | None = None
+    eval_log: list[dict] = field(default_factory=list)
+    report: list[dict] = field(default_factory=list)
+    eval_on: str = "train"
+    norms: dict = field(default_factory=dict)
 
 
 def freeze(policy: VLAPolicy) -> None:
@@ -76,11 +146,192 @@ class PrefixCache:
                 self.tokens[s : s + len(idx)] = pre.tokens.cpu().to(self.tokens.dtype)
                 self.mask[s : s + len(idx)] = pre.mask.cpu()
 
+    def __len__(self) -> int:
+        return len(self.tokens)
+
     def get(self, idx: np.ndarray, device) -> PrefixEmbedding:
         t = torch.from_numpy(np.asarray(idx))
         return PrefixEmbedding(self.tokens[t].to(device=device, dtype=torch.float32), self.mask[t].to(device))
 
 
+# ------------------------------------------------------------------------------------------------ losses
+def losses_k(
+    policy: VLAPolicy,
+    prefix: PrefixEmbedding,
+    inp,
+    actions: torch.Tensor,
+    noise: torch.Tensor,
+    tau: torch.Tensor,
+    mask: torch.Tensor | None,
+) -> torch.Tensor:
+    """Per-sample losses (K, B) for ``K`` draws ``noise`` (K, B, H, A) and ``tau`` (K, B)."""
+    multi = getattr(policy, "flow_matching_loss_multi", None)
+    if multi is not None:
+        return multi(prefix, inp, actions, noise, tau, mask)
+    return torch.stack(
+        [policy.flow_matching_loss(prefix, inp, actions, noise[k], tau[k], mask) for k in range(len(tau))]
+    )
+
+
+def _prefix(policy, frames: FrameSet, idx: np.ndarray, cache: PrefixCache | None, device):
+    b = frames.batch(idx, policy.action_horizon)
+    inp = policy.prepare_arrays(b["images"], b["states"], b["instructions"])  # type: ignore[attr-defined]
+    base = cache.get(idx, device) if cache is not None else policy.embed_prefix(inp)
+    return b, inp, base
+
+
+class FixedEval:
+    """The evaluation frames of every prompt with fixed (noise, time) draws, and their base losses.
+
+    ``idx`` are frame indices into ``frames`` (at most ``per_prompt`` per prompt, evenly spaced within it),
+    ``rows`` their prompt rows. :meth:`frame_losses` returns one loss per frame (mean over the draws).
+    """
+
+    def __init__(
+        self,
+        policy: VLAPolicy,
+        frames: FrameSet,
+        rows: np.ndarray,
+        num_prompts: int,
+        per_prompt: int,
+        draws: int,
+        seed: int,
+        cache: PrefixCache | None = None,
+    ):
+        rows = np.asarray(rows, dtype=np.int64)
+        picks = []
+        for p in range(num_prompts):
+            own = np.flatnonzero(rows == p)
+            if len(own):
+                picks.append(
+                    own[np.unique(np.linspace(0, len(own) - 1, min(len(own), per_prompt)).round().astype(int))]
+                )
+        self.policy, self.frames, self.cache = policy, frames, cache
+        self.idx = np.concatenate(picks) if picks else np.zeros(0, dtype=np.int64)
+        self.rows = rows[self.idx]
+        self.num_prompts = num_prompts
+        gen = torch.Generator().manual_seed(seed)
+        # noise has the shape of the frames' action chunks, as in the tuning batches
+        h, a = policy.action_horizon, frames.actions.shape[1]
+        self.noise = torch.randn((draws, len(self.idx), h, a), generator=gen)
+        self.tau = policy.sample_time(draws * len(self.idx), gen).view(draws, len(self.idx)).cpu()  # type: ignore[attr-defined]
+        self.base = self.frame_losses(None)
+
+    @torch.no_grad()
+    def frame_losses(self, prompts: torch.Tensor | None, batch: int = 64) -> np.ndarray:
+        """Per evaluation frame, the loss with ``prompts[row]`` added (``None``: the base prefix)."""
+        dev = self.policy.device
+        out = []
+        for s in range(0, len(self.idx), batch):
+            sel = self.idx[s : s + batch]
+            b, inp, pre = _prefix(self.policy, self.frames, sel, self.cache, dev)
+            if prompts is not None:
+                pre = pre.add(prompts[torch.from_numpy(self.rows[s : s + batch])].to(dev))
+            loss = losses_k(
+                self.policy,
+                pre,
+                inp,
+                b["actions"].to(dev),
+                self.noise[:, s : s + len(sel)].to(dev),
+                self.tau[:, s : s + len(sel)].to(dev),
+                b["action_mask"].to(dev),
+            )
+            out.append(loss.mean(0).cpu().numpy())
+        return np.concatenate(out) if out else np.zeros(0)
+
+    def per_prompt(self, losses: np.ndarray) -> np.ndarray:
+        """Mean of per-frame ``losses`` for every prompt (NaN where a prompt has no evaluation frame)."""
+        s = np.bincount(self.rows, weights=losses, minlength=self.num_prompts)
+        c = np.bincount(self.rows, minlength=self.num_prompts)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(c > 0, s / np.maximum(c, 1), np.nan)
+
+    def counts(self) -> np.ndarray:
+        return np.bincount(self.rows, minlength=self.num_prompts)
+
+
+# ------------------------------------------------------------------------------------------------ norms
+def token_norms(cache: PrefixCache | None, policy: VLAPolicy, frames: FrameSet, limit: int = 512) -> np.ndarray:
+    """Mean L2 norm of every base prefix token position (m,), over valid tokens of up to ``limit`` frames
+    (evenly spaced); 0 where a position is never valid (padding)."""
+    n = len(frames)
+    idx = np.unique(np.linspace(0, n - 1, min(n, limit)).round().astype(np.int64))
+    if cache is not None:
+        pre = cache.get(idx, "cpu")
+    else:
+        with torch.no_grad():
+            _, _, pre = _prefix(policy, frames, idx, None, policy.device)
+    norms = pre.tokens.float().norm(dim=-1).cpu()
+    mask = pre.mask.cpu().float()
+    return (norms * mask).sum(0).div(mask.sum(0).clamp_min(1.0)).numpy()
+
+
+def norm_summary(prompts: torch.Tensor, base_norms: np.ndarray, n_image: int | None) -> dict:
+    """Prompt token norms against base prefix token norms, for image and language positions.
+
+    ``n_image``: the number of leading image tokens (``None``: all positions reported together).
+    Language positions that are never valid (padding) are left out.
+    """
+    p = prompts.detach().float().norm(dim=-1).mean(0).cpu().numpy()  # (m,) mean over prompts
+    valid = base_norms > 0
+    out = {}
+    parts = (
+        {"all": np.arange(len(p))}
+        if n_image is None
+        else {
+            "image": np.arange(n_image),
+            "language": np.arange(n_image, len(p)),
+        }
+    )
+    for name, pos in parts.items():
+        pos = pos[valid[pos]]
+        if not len(pos):
+            continue
+        base, prompt = float(base_norms[pos].mean()), float(p[pos].mean())
+        out[name] = {"base_token_norm": base, "prompt_token_norm": prompt, "ratio": prompt / base if base else None}
+    return out
+
+
+def _project(bank: SoftPromptBank, bound: torch.Tensor) -> None:
+    """Scale each prompt token down to ``||V_j|| <= bound_j`` (no-op where it is inside)."""
+    with torch.no_grad():
+        n = bank.prompts.norm(dim=-1, keepdim=True)
+        scale = torch.clamp(bound[None, :, None] / n.clamp_min(1e-12), max=1.0)
+        bank.prompts.mul_(scale)
+
+
+def _image_tokens(policy: VLAPolicy) -> int | None:
+    cfg = getattr(policy, "config", None)
+    if cfg is None or not hasattr(cfg, "tokens_per_camera") or not hasattr(cfg, "cameras"):
+        return None
+    return int(len(cfg.cameras) * cfg.tokens_per_camera)
+
+
+class _Sampler:
+    """Batch indices: frames uniformly, or groups uniformly then a frame uniformly within the group."""
+
+    def __init__(self, n: int, groups: np.ndarray | None):
+        self.n = n
+        if groups is not None:
+            order = np.argsort(groups, kind="stable")
+            _, starts, sizes = np.unique(groups[order], return_index=True, return_counts=True)
+            self.order, self.starts, self.sizes = order, torch.from_numpy(starts), torch.from_numpy(sizes)
+        else:
+            self.order = None
+
+    def __call__(self, batch: int, gen: torch.Generator) -> np.ndarray:
+        if self.order is None:
+            return torch.randint(0, self.n, (batch,), generator=gen).numpy()
+        g = torch.randint(0, len(self.sizes), (batch,), generator=gen)
+        within = (torch.rand(batch, generator=gen, dtype=torch.float64) * self.sizes[g]).long()
+        return self.order[(self.starts[g] + within).numpy()]
+
+
+def _hash(a: np.ndarray | None) -> str | None:
+    return None if a is None else hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()[:16]
+
+
+# ------------------------------------------------------------------------------------------------ tuning
 def tune_prompts(
     policy: VLAPolicy,
     frames: FrameSet,
@@ -92,25 +343,43 @@ def tune_prompts(
     desc: str = "tune prompts",
     progress: bool = True,
     cache: PrefixCache | None = None,
+    groups: np.ndarray | None = None,
+    heldout: FrameSet | None = None,
+    heldout_index: np.ndarray | None = None,
+    heldout_cache: PrefixCache | None = None,
 ) -> TuneResult:
     """Tune ``num_prompts`` soft prompts; frame ``n`` trains prompt ``prompt_index[n]``.
 
-    With ``out_dir``, progress is checkpointed there (``tune_state.safetensors`` + ``.json``) every
-    ``checkpoint_every`` steps and a re-run resumes from it.
+    ``groups`` (one integer per frame; default ``prompt_index``) are what ``balance="stage"`` balances
+    batches over: pass the (task, stage) group of every frame. ``heldout`` frames with their prompt rows
+    ``heldout_index`` are the evaluation frames (else the training frames are). With ``out_dir``,
+    progress is checkpointed there (``tune_state.safetensors`` + ``.json``) every ``checkpoint_every``
+    steps and a re-run resumes from it.
     """
     cfg = config
     prompt_index = np.asarray(prompt_index, dtype=np.int64)
     if prompt_index.shape != (len(frames),):
-        raise ValueError(f"prompt_index has shape {prompt_index.shape}, expected ({len(frames)},)")
+        raise InputError(f"prompt_index has shape {prompt_index.shape}, expected ({len(frames)},)")
     if len(frames) == 0:
-        raise ValueError("no frames to tune prompts on")
+        raise InputError("no frames to tune prompts on")
     if prompt_index.min() < 0 or prompt_index.max() >= num_prompts:
-        raise ValueError(f"prompt_index values must lie in 0..{num_prompts - 1}")
+        raise InputError(f"prompt_index values must lie in 0..{num_prompts - 1}")
+    if groups is not None:
+        groups = np.asarray(groups, dtype=np.int64)
+        if groups.shape != prompt_index.shape:
+            raise InputError(f"groups has shape {groups.shape}, expected ({len(frames)},)")
+    if heldout is not None:
+        heldout_index = np.asarray(heldout_index, dtype=np.int64) if heldout_index is not None else None
+        if heldout_index is None or heldout_index.shape != (len(heldout),):
+            raise InputError(f"heldout frames need heldout_index of shape ({len(heldout)},)")
+        if len(heldout_index) and (heldout_index.min() < 0 or heldout_index.max() >= num_prompts):
+            raise InputError(f"heldout_index values must lie in 0..{num_prompts - 1}")
+    elif cfg.select == "heldout":
+        raise InputError("TuneConfig.select='heldout' needs held-out frames (tune_prompts(..., heldout=...))")
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     freeze(policy)
     device = policy.device
-    horizon = policy.action_horizon
     bank = SoftPromptBank(num_prompts, policy.prefix_shape, cfg.init_std, cfg.seed).to(device)
     opt = torch.optim.AdamW(bank.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -118,82 +387,180 @@ def tune_prompts(
         "tune_config_hash": config_hash(cfg),
         "policy": policy.fingerprint(),
         "num_prompts": num_prompts,
-        "index_hash": hashlib.sha256(prompt_index.tobytes()).hexdigest()[:16],
+        "index_hash": _hash(prompt_index),
+        "groups_hash": _hash(groups),
+        "heldout_hash": _hash(heldout_index),
         "frames": len(frames),
     }
-    step, log = 0, []
-    state = Path(out_dir) if out_dir is not None else None
-    if state is not None and resume and (state / "tune_state.json").exists():
-        step, log = _load(state, bank, opt, gen, meta)
     if cfg.cache_prefix and cache is None:
         cache = PrefixCache(policy, frames, dtype=cfg.cache_dtype, progress=progress)
+    if heldout is not None and cfg.cache_prefix and heldout_cache is None:
+        heldout_cache = PrefixCache(policy, heldout, dtype=cfg.cache_dtype, progress=progress)
+    eval_on = "heldout" if heldout is not None else "train"
+    ev = (
+        FixedEval(
+            policy,
+            heldout,
+            heldout_index,
+            num_prompts,
+            cfg.eval_frames,
+            cfg.eval_flow_samples,
+            cfg.eval_seed,
+            heldout_cache,
+        )
+        if heldout is not None
+        else FixedEval(
+            policy, frames, prompt_index, num_prompts, cfg.eval_frames, cfg.eval_flow_samples, cfg.eval_seed, cache
+        )
+    )
+    base_pp = ev.per_prompt(ev.base)
+    base_norms = token_norms(cache, policy, frames)
+    bound = torch.from_numpy(cfg.prompt_bound * base_norms).float().to(device) if cfg.prompt_bound > 0 else None
+
+    step, log, eval_log = 0, [], []
+    # the step-0 candidate of every prompt is the zero prompt: the base policy, whose loss is base_pp
+    best = torch.zeros_like(bank.prompts.detach())
+    best_loss, best_step = base_pp.copy(), np.zeros(num_prompts, dtype=np.int64)
+    state = Path(out_dir) if out_dir is not None else None
+    if state is not None and resume and has_run_state(state, STATE_NAME):
+        step, log, eval_log, best, best_loss, best_step = _load(state, bank, opt, gen, meta)
+    else:
+        eval_log.append(_eval_record(0, base_pp, base_pp, ev))
+
+    sampler = _Sampler(
+        len(frames), (groups if groups is not None else prompt_index) if cfg.balance == "stage" else None
+    )
+    k = cfg.flow_samples
     t0 = time.time()
     bar = tqdm(total=cfg.steps, initial=step, desc=desc, disable=not progress, dynamic_ncols=True)
     window: list[float] = []
+    window_base: list[float] = []
     try:
         while step < cfg.steps:
-            idx = torch.randint(0, len(frames), (cfg.batch_size,), generator=gen).numpy()
-            b = frames.batch(idx, horizon)
-            inp = policy.prepare_arrays(b["images"], b["states"], b["instructions"])  # type: ignore[attr-defined]
-            base = cache.get(idx, device) if cache is not None else policy.embed_prefix(inp)
-            noise = torch.randn(b["actions"].shape, generator=gen).to(device)
-            tau = policy.sample_time(cfg.batch_size, gen)  # type: ignore[attr-defined]
+            idx = sampler(cfg.batch_size, gen)
+            b, inp, base = _prefix(policy, frames, idx, cache, device)
+            noise = torch.randn((k, *b["actions"].shape), generator=gen).to(device)
+            tau = policy.sample_time(k * cfg.batch_size, gen).view(k, cfg.batch_size).to(device)  # type: ignore[attr-defined]
             rows = torch.from_numpy(prompt_index[idx]).to(device)
-            prefix = base.add(bank(rows))
-            loss = policy.flow_matching_loss(
-                prefix, inp, b["actions"].to(device), noise, tau, b["action_mask"].to(device)
-            ).mean()
+            acts, mask = b["actions"].to(device), b["action_mask"].to(device)
+            loss = losses_k(policy, base.add(bank(rows)), inp, acts, noise, tau, mask).mean()
+            if cfg.log_base:
+                with torch.no_grad():
+                    window_base.append(float(losses_k(policy, base, inp, acts, noise, tau, mask).mean()))
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * min(1.0, (step + 1) / max(1, cfg.warmup_steps))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            if bound is not None:
+                _project(bank, bound)
             step += 1
             window.append(float(loss.detach()))
             bar.update(1)
             if step % cfg.log_every == 0 or step == cfg.steps:
-                log.append({"step": step, "loss": float(np.mean(window))})
-                bar.set_postfix(loss=f"{log[-1]['loss']:.4f}")
-                window = []
-            if state is not None and (step % cfg.checkpoint_every == 0 or step == cfg.steps):
-                _save(state, step, bank, opt, gen, meta, log)
+                rec = {"step": step, "loss": float(np.mean(window))}
+                if window_base:
+                    rec["base_loss"] = float(np.mean(window_base))
+                log.append(rec)
+                bar.set_postfix(loss=f"{rec['loss']:.4f}", base=f"{rec.get('base_loss', float('nan')):.4f}")
+                window, window_base = [], []
+            if (cfg.eval_every and step % cfg.eval_every == 0) or step == cfg.steps:
+                now = ev.per_prompt(ev.frame_losses(bank.prompts.detach()))
+                eval_log.append(_eval_record(step, now, base_pp, ev))
+                better = np.isfinite(now) & (now < best_loss)
+                if better.any():
+                    sel = torch.from_numpy(np.flatnonzero(better))
+                    best[sel] = bank.prompts.detach()[sel].clone()
+                    best_loss[better], best_step[better] = now[better], step
+            if state is not None and ((cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or step == cfg.steps):
+                _save(state, step, bank, opt, gen, meta, log, eval_log, best, best_loss, best_step)
     finally:
         bar.close()
-    return TuneResult(prompts=bank.prompts.detach().cpu().clone(), log=log, seconds=time.time() - t0, steps=step)
+    last = bank.prompts.detach().cpu().clone()
+    counts = ev.counts()
+    steps_of = np.full(num_prompts, step)
+    chosen = last
+    if cfg.select == "heldout":
+        # a prompt without held-out frames has nothing to be selected on: it keeps its last step
+        unseen = torch.from_numpy(counts == 0)
+        chosen = torch.where(unseen[:, None, None], last, best.cpu())
+        steps_of = np.where(counts == 0, step, best_step)
+    if cfg.select == "last" and eval_log and eval_log[-1]["step"] == step:
+        final = np.array([np.nan if x is None else x for x in eval_log[-1]["per_prompt"]], dtype=np.float64)
+    else:
+        final = ev.per_prompt(ev.frame_losses(chosen))
+    frames_pp = np.bincount(prompt_index, minlength=num_prompts)
+    report = []
+    for p in range(num_prompts):
+        b0, b1 = float(base_pp[p]), float(final[p])
+        report.append(
+            {
+                "prompt": p,
+                "base_loss": None if np.isnan(b0) else b0,
+                "prompted_loss": None if np.isnan(b1) else b1,
+                "rel_change": None if np.isnan(b0) or b0 == 0 else b1 / b0 - 1.0,
+                "step": int(steps_of[p]),
+                "frames": int(frames_pp[p]),
+                "eval_frames": int(counts[p]),
+                "prompt_norm": float(chosen[p].norm()),
+            }
+        )
+    norms = norm_summary(chosen, base_norms, _image_tokens(policy))
+    return TuneResult(
+        prompts=chosen,
+        log=log,
+        seconds=time.time() - t0,
+        steps=step,
+        last=last,
+        eval_log=eval_log,
+        report=report,
+        eval_on=eval_on,
+        norms=norms,
+    )
 
 
-def _save(folder: Path, step, bank, opt, gen, meta, log) -> None:
-    folder.mkdir(parents=True, exist_ok=True)
-    t = {"prompts": bank.prompts.detach().cpu().contiguous(), "rng": gen.get_state()}
-    st = opt.state_dict()
-    for pid, s in st["state"].items():
-        for name, val in s.items():
-            t[f"opt.{pid}.{name}"] = torch.as_tensor(val).detach().cpu().contiguous()
-    save_file(t, str(folder / "tune_state.safetensors.tmp"))
-    info = dict(meta, step=step, log=log, param_groups=st["param_groups"])
-    (folder / "tune_state.json.tmp").write_text(json.dumps(info, indent=1), encoding="utf-8")
-    os.replace(folder / "tune_state.safetensors.tmp", folder / "tune_state.safetensors")
-    os.replace(folder / "tune_state.json.tmp", folder / "tune_state.json")
+def _eval_record(step: int, now: np.ndarray, base: np.ndarray, ev: FixedEval) -> dict:
+    w = ev.counts().astype(np.float64)
+    ok = w > 0
+    return {
+        "step": step,
+        "loss": float(np.sum(now[ok] * w[ok]) / w[ok].sum()) if ok.any() else None,
+        "base_loss": float(np.sum(base[ok] * w[ok]) / w[ok].sum()) if ok.any() else None,
+        "per_prompt": [None if np.isnan(x) else float(x) for x in now],
+    }
 
 
-def _load(folder: Path, bank, opt, gen, meta) -> tuple[int, list]:
-    info = json.loads((folder / "tune_state.json").read_text(encoding="utf-8"))
-    for key in ("tune_config_hash", "policy", "num_prompts", "index_hash", "frames"):
-        if info.get(key) != meta.get(key):
-            raise ValueError(
-                f"{folder}: a tuning run with a different {key} is stored here; remove it or use another folder"
-            )
-    t = load_file(str(folder / "tune_state.safetensors"))
+def _save(folder: Path, step, bank, opt, gen, meta, log, eval_log, best, best_loss, best_step) -> None:
+    tensors = {"prompts": bank.prompts.detach().cpu(), "best": best.detach().cpu()}
+    info = dict(
+        meta,
+        step=step,
+        log=log,
+        eval_log=eval_log,
+        best_loss=[None if np.isnan(x) else float(x) for x in best_loss],
+        best_step=[int(x) for x in best_step],
+    )
+    save_run_state(folder, STATE_NAME, tensors, opt, gen, info)
+
+
+def _load(folder: Path, bank, opt, gen, meta):
+    import json
+
+    stored = json.loads((folder / f"{STATE_NAME}.json").read_text(encoding="utf-8"))
+    keys = ("tune_config_hash", "policy", "num_prompts", "index_hash", "groups_hash", "heldout_hash", "frames")
+    check_meta(folder, stored, meta, keys, "remove it or use another folder")
+    t, info = load_run_state(folder, STATE_NAME, opt, gen)
     with torch.no_grad():
         bank.prompts.copy_(t["prompts"])
-    state: dict = {}
-    for k, v in t.items():
-        if k.startswith("opt."):
-            _, pid, name = k.split(".", 2)
-            state.setdefault(int(pid), {})[name] = v
-    opt.load_state_dict({"state": state, "param_groups": info["param_groups"]})
-    gen.set_state(t["rng"])
-    return int(info["step"]), list(info.get("log", []))
+    best_loss = np.array([np.nan if x is None else x for x in info["best_loss"]], dtype=np.float64)
+    return (
+        int(info["step"]),
+        list(info.get("log", [])),
+        list(info.get("eval_log", [])),
+        t["best"].to(bank.prompts.device),
+        best_loss,
+        np.asarray(info["best_step"], dtype=np.int64),
+    )
 
 
 def stage_losses(
@@ -205,26 +572,35 @@ def stage_losses(
     seed: int = 0,
     repeats: int = 4,
 ) -> float:
-    """Mean flow-matching loss on ``frames_idx`` with fixed noise/time (``prompts=None``: the base prefix)."""
+    """Mean flow-matching loss on ``frames_idx`` with fixed noise/time (``prompts=None``: the base prefix).
+
+    The draws depend only on ``seed``, ``repeats`` and ``len(frames_idx)``: a base and a prompted call with
+    the same arguments see the same noise and time.
+    """
     gen = torch.Generator().manual_seed(seed)
     device = policy.device
+    frames_idx = np.asarray(frames_idx, dtype=np.int64)
+    n = len(frames_idx)
+    noise = torch.randn((repeats, n, policy.action_horizon, frames.actions.shape[1]), generator=gen)
+    tau = policy.sample_time(repeats * n, gen).view(repeats, n).cpu()  # type: ignore[attr-defined]
     losses = []
     with torch.no_grad():
-        for _ in range(repeats):
-            for s in range(0, len(frames_idx), 64):
-                idx = frames_idx[s : s + 64]
-                b = frames.batch(idx, policy.action_horizon)
-                inp = policy.prepare_arrays(b["images"], b["states"], b["instructions"])  # type: ignore[attr-defined]
-                prefix = policy.embed_prefix(inp)
-                if prompts is not None:
-                    prefix = prefix.add(prompts[torch.from_numpy(prompt_index[idx])].to(device))
-                noise = torch.randn(b["actions"].shape, generator=gen).to(device)
-                tau = policy.sample_time(len(idx), gen)  # type: ignore[attr-defined]
-                losses.append(
-                    policy.flow_matching_loss(
-                        prefix, inp, b["actions"].to(device), noise, tau, b["action_mask"].to(device)
-                    )
-                )
+        for s in range(0, n, 64):
+            idx = frames_idx[s : s + 64]
+            b, inp, prefix = _prefix(policy, frames, idx, None, device)
+            if prompts is not None:
+                prefix = prefix.add(prompts[torch.from_numpy(np.asarray(prompt_index)[idx])].to(device))
+            losses.append(
+                losses_k(
+                    policy,
+                    prefix,
+                    inp,
+                    b["actions"].to(device),
+                    noise[:, s : s + len(idx)].to(device),
+                    tau[:, s : s + len(idx)].to(device),
+                    b["action_mask"].to(device),
+                ).reshape(-1)
+            )
     return float(torch.cat(losses).mean())
 
 

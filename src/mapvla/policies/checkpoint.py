@@ -10,9 +10,11 @@ import json
 import os
 from pathlib import Path
 
-import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
+
+from mapvla.shared.errors import InputError
+from mapvla.shared.io import commit, dumps, save_tensors
 
 FORMAT = "mapvla-policy"
 FORMAT_VERSION = 1
@@ -20,7 +22,7 @@ WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(InputError):
     """A checkpoint that is missing, truncated, from another format, or does not match its config."""
 
 
@@ -32,12 +34,10 @@ def save_checkpoint(
     normalization: dict[str, dict[str, list[float]]],
     training: dict | None = None,
 ) -> Path:
-    """Write atomically (temp files, then rename) so an interrupted save never leaves a half checkpoint."""
+    """Write atomically (temp files, then rename: weights first, ``config.json`` last) so an interrupted
+    save never leaves a half checkpoint."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().cpu().contiguous() for k, v in state_dict.items()}
-    tmp_w = path / (WEIGHTS + ".tmp")
-    save_file(tensors, str(tmp_w))
     meta = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -46,21 +46,10 @@ def save_checkpoint(
         "normalization": normalization,
         "training": training or {},
     }
-    tmp_c = path / (CONFIG + ".tmp")
-    tmp_c.write_text(json.dumps(meta, indent=2, default=_json_default), encoding="utf-8")
-    os.replace(tmp_w, path / WEIGHTS)
-    os.replace(tmp_c, path / CONFIG)
+    save_tensors(path / WEIGHTS, state_dict, commit_now=False)
+    (path / CONFIG).with_name(CONFIG + ".tmp").write_text(dumps(meta, 2), encoding="utf-8")
+    commit([path / WEIGHTS, path / CONFIG])
     return path
-
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, tuple):
-        return list(o)
-    raise TypeError(f"not JSON serialisable: {type(o)}")
 
 
 def read_checkpoint_meta(path: str | os.PathLike) -> dict:
