@@ -26,6 +26,7 @@ import json
 from dataclasses import asdict, dataclass, is_dataclass
 from typing import Any, NamedTuple, Protocol, runtime_checkable
 
+import numpy as np
 import torch
 
 
@@ -151,3 +152,18 @@ def tensor_hash(tensors: dict[str, torch.Tensor]) -> str:
         h.update(str(t.dtype).encode())
         h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return h.hexdigest()[:16]
+
+
+def stack_observations(observations, cameras) -> tuple[dict[str, np.ndarray], np.ndarray, list[str]]:
+    """Batch observations into ``(images per camera (B, H, W, 3), states (B, D) float32, instructions)``,
+    the arrays every policy's ``prepare_arrays`` takes; a step that was not rendered is named."""
+    if not observations:
+        raise ValueError("prepare() needs at least one observation")
+    images = {}
+    for cam in cameras:
+        try:
+            images[cam] = np.stack([o.images[cam] for o in observations])
+        except (TypeError, KeyError) as e:
+            raise ValueError(f"observation has no image for camera {cam!r} (was the step rendered?)") from e
+    states = np.stack([np.asarray(o.state, np.float32) for o in observations])
+    return images, states, [o.instruction for o in observations]

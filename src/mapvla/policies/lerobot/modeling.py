@@ -37,7 +37,7 @@ import torch
 from torch import nn
 
 from mapvla.envs.base import Observation
-from mapvla.policies.base import PolicyInput, PrefixEmbedding, make_fingerprint, tensor_hash
+from mapvla.policies.base import PolicyInput, PrefixEmbedding, make_fingerprint, stack_observations, tensor_hash
 from mapvla.policies.lerobot.configuration import (
     SUPPORTED_TYPES,
     LeRobotAdapterConfig,
@@ -250,16 +250,7 @@ class LeRobotPolicy(nn.Module):
     # ------------------------------------------------------------------ inputs
     def prepare(self, observations: list[Observation]) -> PolicyInput:
         """Batch observations (each with the mapped cameras' images) into the policy's input."""
-        if not observations:
-            raise ValueError("prepare() needs at least one observation")
-        images = {}
-        for cam in self.adapter.camera_map:
-            try:
-                images[cam] = np.stack([o.images[cam] for o in observations])
-            except (TypeError, KeyError) as e:
-                raise ValueError(f"observation has no image for camera {cam!r} (was the step rendered?)") from e
-        states = np.stack([np.asarray(o.state, np.float32) for o in observations])
-        return self.prepare_arrays(images, states, [o.instruction for o in observations])
+        return self.prepare_arrays(*stack_observations(observations, self.adapter.camera_map))
 
     @torch.no_grad()
     def prepare_arrays(self, images: dict, states, instructions: list[str]) -> PolicyInput:

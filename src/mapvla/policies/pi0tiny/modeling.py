@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mapvla.policies.base import PolicyInput, PrefixEmbedding, make_fingerprint, tensor_hash
+from mapvla.policies.base import PolicyInput, PrefixEmbedding, make_fingerprint, stack_observations, tensor_hash
 from mapvla.policies.pi0tiny.configuration import Pi0TinyConfig
 from mapvla.policies.pi0tiny.processing import HashTokenizer, Normalizer, images_to_tensor
 from mapvla.shared.schema import Observation
@@ -186,16 +186,7 @@ class Pi0TinyPolicy(nn.Module):
     # ------------------------------------------------------------------ inputs
     def prepare(self, observations: list[Observation]) -> PolicyInput:
         """Batch a list of observations (each with images) into the policy's input."""
-        if not observations:
-            raise ValueError("prepare() needs at least one observation")
-        images = {}
-        for cam in self.config.cameras:
-            try:
-                images[cam] = np.stack([o.images[cam] for o in observations])
-            except (TypeError, KeyError) as e:
-                raise ValueError(f"observation has no image for camera {cam!r} (was the step rendered?)") from e
-        states = np.stack([o.state for o in observations])
-        return self.prepare_arrays(images, states, [o.instruction for o in observations])
+        return self.prepare_arrays(*stack_observations(observations, self.config.cameras))
 
     def prepare_arrays(
         self,
