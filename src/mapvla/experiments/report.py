@@ -16,6 +16,7 @@ import numpy as np
 
 from mapvla.eval.runner import Cell, read_episodes, summarize, variant_mean
 from mapvla.eval.stats import compare_variants, wilson
+from mapvla.shared.io import write_json
 from mapvla.shared.provenance import machine_description
 
 ABLATION = ("base", "universal", "task", "stage", "mapvla")
@@ -579,7 +580,7 @@ def write_report(
     for k in sorted(blocks):
         head += blocks[k]
     (out / "report.md").write_text("\n".join(head) + "\n", encoding="utf-8")
-    (out / "experiment.json").write_text(json.dumps(data, indent=2, default=float), encoding="utf-8")
+    write_json(out / "experiment.json", data)
     return data
 
 

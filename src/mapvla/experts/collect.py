@@ -53,6 +53,7 @@ from mapvla.data.lerobot import (
 )
 from mapvla.envs.base import CAMERAS
 from mapvla.shared.errors import InputError
+from mapvla.shared.io import write_json
 
 STAGING = "mapvla/staging"
 MANIFEST = "mapvla/manifest.json"
@@ -439,10 +440,7 @@ def _read_staging(staging: Path, config: CollectConfig) -> dict:
         saved = {"invariants": now, "targets": {}}
     for t in config.tasks:
         saved["targets"][str(t)] = config.demos_per_task
-    staging.mkdir(parents=True, exist_ok=True)
-    tmp = cfg_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(saved, indent=2))
-    os.replace(tmp, cfg_path)
+    write_json(cfg_path, saved)
     return saved
 
 
@@ -702,9 +700,9 @@ def assemble(
     for r in records:
         by_key[(r["task"], r["attempt"])] = r
     all_records = [by_key[k] for k in sorted(by_key)]
-    _write_json(out / ATTEMPTS_JSON, all_records)
+    write_json(out / ATTEMPTS_JSON, all_records)
     manifest = _manifest(out, saved, episodes, all_records, new_records, summary, config, wall_seconds, t_assemble)
-    _write_json(out / MANIFEST, manifest)
+    write_json(out / MANIFEST, manifest)
     return manifest
 
 
@@ -804,13 +802,6 @@ def _rerender_summary(episodes: list[dict]) -> dict:
         "episodes_checked": len(diffs),
         "max_abs_diff": max(diffs) if diffs else None,
     }
-
-
-def _write_json(path: Path, data) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
 
 
 def code_version() -> str:

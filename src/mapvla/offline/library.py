@@ -15,10 +15,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 
 from mapvla.offline.prompts import GRANULARITIES, PromptLayout
 from mapvla.shared.errors import InputError
+from mapvla.shared.io import commit, dumps, save_tensors, tmp_path, write_text
 from mapvla.shared.schema import TaskIdentity
 
 FORMAT = "mapvla-memory-library"
@@ -178,10 +179,10 @@ class MemoryLibrary:
             "prompt_granularities": sorted(self.prompts),
             "tasks": tasks_meta,
         }
-        save_file(tensors, str(path / (ARRAYS + ".tmp")))
-        (path / (MANIFEST + ".tmp")).write_text(json.dumps(manifest, indent=2, default=_plain), encoding="utf-8")
-        os.replace(path / (ARRAYS + ".tmp"), path / ARRAYS)
-        os.replace(path / (MANIFEST + ".tmp"), path / MANIFEST)
+        # tensors first, the manifest that describes them last: a reader never sees a manifest without its arrays
+        save_tensors(path / ARRAYS, tensors, commit_now=False)
+        write_text(tmp_path(path / MANIFEST), dumps(manifest))
+        commit([path / ARRAYS, path / MANIFEST])
         return path
 
     @classmethod
@@ -255,13 +256,3 @@ class MemoryLibrary:
         if fingerprint is not None:
             lib.check_policy(fingerprint, where=str(path))
         return lib
-
-
-def _plain(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.integer, np.floating)):
-        return o.item()
-    if isinstance(o, tuple):
-        return list(o)
-    raise TypeError(f"not JSON serialisable: {type(o)}")
