@@ -1,0 +1,38 @@
+"""The dataset manifest: a rebuilt dataset is checked against it, and a difference is located."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import shutil
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ROOT / "tests" / "data" / "libero10_tiny"
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("dataset_manifest", ROOT / "scripts" / "dataset_manifest.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_manifest_verifies_a_copy_and_locates_a_change(tmp_path, capsys):
+    mod = _script()
+    data = tmp_path / "data"
+    shutil.copytree(TINY, data)
+    man = tmp_path / "m.json"
+    assert mod.main([str(data), str(man)]) == 0
+    m = json.loads(man.read_text())
+    assert len(m["episodes"]) == 3 and all(len(e["arrays_sha256"]) == 64 for e in m["episodes"])
+    assert m["collection"]["command"].startswith("python -m mapvla.data.collect")
+    assert mod.main([str(data), str(man), "--verify"]) == 0
+    # one changed byte in one data file: the file is named, the run fails
+    f = next(p for p in sorted(data.rglob("*.parquet")) if "mapvla" not in p.parts)
+    b = bytearray(f.read_bytes())
+    b[len(b) // 2] ^= 0xFF
+    f.write_bytes(bytes(b))
+    capsys.readouterr()
+    assert mod.main([str(data), str(man), "--verify"]) == 1
+    assert str(f.relative_to(data)) in capsys.readouterr().out
