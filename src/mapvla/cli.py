@@ -123,10 +123,15 @@ def cmd_evaluate(a: argparse.Namespace) -> None:
         ray_address=a.ray_address,
         retries=a.retries,
     )
+    from mapvla.eval.stats import wilson
+
     for v, cells in summarize(eps).items():
-        mean, std, _ = variant_mean(cells)
+        mean, std, per_seed = variant_mean(cells)
         n = sum(c.trials for c in cells.values())
-        print(f"{v:24s} success {100 * mean:5.1f}% ± {100 * std:.1f} over {n} episodes")
+        s = sum(c.successes for c in cells.values())
+        lo, hi = wilson(s, n)
+        spread = f", ± {100 * std:.1f} across {len(per_seed)} seeds" if len(per_seed) > 1 else ""
+        print(f"{v:24s} success {100 * mean:5.1f}% ({s}/{n} episodes, 95% CI {100 * lo:.0f}-{100 * hi:.0f}{spread})")
 
 
 def cmd_report(a: argparse.Namespace) -> None:
