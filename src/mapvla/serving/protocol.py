@@ -24,13 +24,13 @@ Control messages carry ``"__ctrl__"``: ``episode_start`` (with optional ``__expe
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from mapvla.shared.errors import InputError
+from mapvla.shared.schema import normalize_text as normalize_instruction  # the one rule, as libraries use it
 
 __all__ = [
     "CAMERA_KEYS",
@@ -68,11 +68,6 @@ class ProtocolError(InputError):
 def camera_key(camera: str) -> str:
     """The observation key of a policy camera (openpi's names for LIBERO's two cameras, else ``observation/<cam>``)."""
     return CAMERA_KEYS.get(camera, f"observation/{camera}")
-
-
-def normalize_instruction(text: str) -> str:
-    """Lower-case, punctuation dropped, words joined by single spaces: how prompts are matched to library tasks."""
-    return " ".join(re.findall(r"[a-z0-9]+", text.lower()))
 
 
 class TaskMatcher:

@@ -1,19 +1,14 @@
-"""Where and how a result was made: the machine, the code version, one run record.
-
-Every results file (collection manifest, training log, evaluation protocol, benchmark output, report)
-carries a :func:`run_record`, so a figure can be traced to the command, code and machine behind it.
-"""
+"""Where a result was made: the machine and the code version, as results files and benchmarks record them."""
 
 from __future__ import annotations
 
-import datetime as _dt
 import os
 import platform
 import subprocess
 import sys
 from pathlib import Path
 
-__all__ = ["machine_description", "code_version", "run_record"]
+__all__ = ["machine_description", "code_version"]
 
 
 def _accelerator() -> str:
@@ -61,14 +56,3 @@ def code_version(root: str | os.PathLike | None = None) -> str:
         return head + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
-
-
-def run_record(command: str | None = None) -> dict:
-    """Command line, UTC time, machine, code version and Python version of this process."""
-    return {
-        "command": command if command is not None else " ".join(["mapvla"] + sys.argv[1:]),
-        "date": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
-        "machine": machine_description(),
-        "code_version": code_version(),
-        "python": platform.python_version(),
-    }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,8 +33,9 @@ class Observation:
 
 
 def normalize_text(text: str) -> str:
-    """An instruction as compared across sources: lower case, single spaces, no trailing full stop."""
-    return " ".join(str(text).lower().split()).rstrip(".").strip()
+    """An instruction as compared across sources (a library's tasks, an environment's BDDL, a client's prompt):
+    lower case, punctuation dropped, words joined by single spaces."""
+    return " ".join(re.findall(r"[a-z0-9]+", str(text).lower()))
 
 
 @dataclass(frozen=True)
