@@ -185,27 +185,24 @@ def alpha_stats(episodes: list[dict], variant: str = "mapvla") -> dict:
     }
 
 
+def _ensemble_arrays(episodes: list[dict], variant: str) -> tuple[np.ndarray, ...] | None:
+    """Per MAP-VLA query: alpha, d_mem, d_base and their gripper-column parts (None without any)."""
+    keys = ("alphas", "d_mem", "d_base", "d_mem_gripper", "d_base_gripper")
+    rows = [q for e in episodes if e["variant"] == variant for q in zip(*(e.get(k, []) for k in keys), strict=False)]
+    if not rows:
+        return None
+    return tuple(np.asarray(x, dtype=np.float64) for x in zip(*rows, strict=True))
+
+
 def ensemble_stats(episodes: list[dict], variant: str = "mapvla") -> dict:
     """What alpha was made of: the distances of the two chunks to the reference actions, per query.
 
     ``gripper_share`` is the part of ``|d_base - d_mem|`` that comes from the gripper column alone: near 1
     means alpha moves only when the two chunks disagree on opening or closing the gripper."""
-    rows = [
-        (a, dm, db, gm, gb)
-        for e in episodes
-        if e["variant"] == variant
-        for a, dm, db, gm, gb in zip(
-            e.get("alphas", []),
-            e.get("d_mem", []),
-            e.get("d_base", []),
-            e.get("d_mem_gripper", []),
-            e.get("d_base_gripper", []),
-            strict=False,
-        )
-    ]
-    if not rows:
+    arrays = _ensemble_arrays(episodes, variant)
+    if arrays is None:
         return {}
-    a, dm, db, gm, gb = (np.asarray(x, dtype=np.float64) for x in zip(*rows, strict=True))
+    a, dm, db, gm, gb = arrays
     gap = np.abs(db - dm)
     share = np.divide(np.abs(gb - gm), gap, out=np.zeros_like(gap), where=gap > 0)
     decisive = np.abs(a - 0.5) > 0.4
@@ -223,14 +220,12 @@ def ensemble_stats(episodes: list[dict], variant: str = "mapvla") -> dict:
 
 def plot_ensemble(episodes: list[dict], path: Path, variant: str = "mapvla") -> bool:
     """Histogram of d_base - d_mem (whole chunk) and of its gripper-column part."""
-    db = [x for e in episodes if e["variant"] == variant for x in e.get("d_base", [])]
-    dm = [x for e in episodes if e["variant"] == variant for x in e.get("d_mem", [])]
-    gb = [x for e in episodes if e["variant"] == variant for x in e.get("d_base_gripper", [])]
-    gm = [x for e in episodes if e["variant"] == variant for x in e.get("d_mem_gripper", [])]
-    if not db or len(db) != len(dm) or len(gb) != len(db) or len(gm) != len(db):
+    arrays = _ensemble_arrays(episodes, variant)
+    if arrays is None:
         return False
+    _, dm, db, gm, gb = arrays
     plt = _plt()
-    whole, grip = np.asarray(db) - np.asarray(dm), np.asarray(gb) - np.asarray(gm)
+    whole, grip = db - dm, gb - gm
     lim = float(np.percentile(np.abs(whole), 99)) or 1.0
     fig, ax = plt.subplots(figsize=(6, 3.2))
     bins = np.linspace(-lim, lim, 41)
