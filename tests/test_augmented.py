@@ -138,3 +138,36 @@ def test_prompt_of_the_reset_task_is_used_when_task_ids_do_not_start_at_zero(tra
     other.reset(5, seed=1)
     if mode != "universal":
         assert not np.array_equal(chunk, other.act(obs_of(ep, 0)))
+
+
+def test_action_std_option_weights_each_dimension_and_logs_per_dimension_distances(setup):
+    from mapvla.online.augmented import task_action_std
+
+    policy, lib, eps = setup
+    ep = eps[2]
+    key = lib.tasks[lib.task_position(ep.instruction)].key
+    infos = {}
+    for norm in ("none", "action_std"):
+        agent = MemoryAugmentedPolicy(policy, lib, AugmentConfig(mode="mapvla", normalize=norm))
+        agent.reset(key, seed=4)
+        for t in range(5):
+            agent.observe(ep.states[t])
+        agent.act(obs_of(ep, 5))
+        infos[norm] = dict(agent.last_info)
+    plain, scaled = infos["none"], infos["action_std"]
+    dm, db = np.asarray(scaled["d_mem_dims"]), np.asarray(scaled["d_base_dims"])
+    assert dm.shape == (7,) and dm.sum() == pytest.approx(scaled["d_mem"]) and db[-1] == scaled["d_base_gripper"]
+    # same noise, so the same chunks and distances; only the weighting of the dimensions differs
+    np.testing.assert_allclose(plain["d_mem_dims"], scaled["d_mem_dims"])
+    w = 1.0 / task_action_std(lib.tasks[lib.task_position(key)].actions) ** 2
+    x = float(((db - dm) * w).sum())
+    assert scaled["alpha"] == pytest.approx(1.0 / (1.0 + math.exp(-x)), rel=1e-6, abs=1e-12)
+    with pytest.raises(ValueError, match="normalize"):
+        AugmentConfig(normalize="zscore")
+
+
+def test_task_action_std_floors_constant_columns():
+    from mapvla.online.augmented import task_action_std
+
+    a = [np.array([[0.0, 1.0], [2.0, 1.0]]), np.array([[4.0, 1.0]])]
+    np.testing.assert_allclose(task_action_std(a), [np.std([0.0, 2.0, 4.0]), 1e-3])

@@ -122,3 +122,45 @@ def test_bad_input():
     for t in (0.0, -1.0, float("inf"), float("nan"), True, "1"):
         with pytest.raises(ValueError, match="temperature"):
             ensemble(x, x, x, temperature=t)
+
+
+@FAST
+@given(triples(), st.floats(0.1, 10.0), st.data())
+def test_scale_matches_the_distance_of_scaled_chunks(t, temperature, data):
+    a_mem, a_base, a_ref = t
+    scale = data.draw(hnp.arrays(np.float64, (a_mem.shape[1],), elements=st.floats(0.05, 5.0)))
+    d_mem = float((((a_mem - a_ref) / scale) ** 2).sum())
+    d_base = float((((a_base - a_ref) / scale) ** 2).sum())
+    x = (d_mem - d_base) / temperature
+    expected = 0.0 if x > 700 else 1.0 / (1.0 + math.exp(x))
+    action, alpha = ensemble(a_mem, a_base, a_ref, temperature, scale=scale)
+    assert alpha == pytest.approx(expected, rel=1e-9, abs=1e-12)
+    # the blend itself stays in action units
+    np.testing.assert_allclose(action, alpha * a_mem + (1 - alpha) * a_base, rtol=1e-12, atol=1e-12)
+
+
+@FAST
+@given(triples(), st.floats(0.2, 3.0))
+def test_a_uniform_scale_is_a_temperature(t, c):
+    a_mem, a_base, a_ref = t
+    _, by_scale = ensemble(a_mem, a_base, a_ref, scale=np.full(a_mem.shape[1], c))
+    _, by_temperature = ensemble(a_mem, a_base, a_ref, temperature=c * c)
+    assert by_scale == pytest.approx(by_temperature, rel=1e-9, abs=1e-12)
+
+
+def test_scale_can_flip_the_choice():
+    # the memory chunk is right on the arm and wrong on the gripper: plain distance prefers the base; weighting
+    # the gripper down (its demonstrations' std is large) prefers the memory chunk
+    ref = np.zeros((4, 2))
+    mem = np.array([[0.0, 1.0]] * 4)
+    base = np.array([[0.5, 0.0]] * 4)
+    _, plain = ensemble(mem, base, ref)
+    _, scaled = ensemble(mem, base, ref, scale=np.array([0.1, 2.0]))
+    assert plain < 0.5 < scaled
+
+
+@pytest.mark.parametrize("scale", [np.ones(3), np.array([1.0, 0.0]), np.array([1.0, np.nan]), np.array([-1.0, 1.0])])
+def test_bad_scale_is_refused(scale):
+    x = np.zeros((2, 2))
+    with pytest.raises(ValueError, match="scale"):
+        ensemble(x, x, x, scale=scale)

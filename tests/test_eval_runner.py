@@ -72,6 +72,7 @@ def test_variant_mistakes_are_one_line_errors(tmp_path):
         ([Variant("x", POLICY, "stage", str(tmp_path))], r"variant 'x': .*not a memory library|missing"),
         ([Variant("x", POLICY, perturbation="fog")], r"variant 'x': unknown perturbation 'fog'"),
         ([Variant("x", POLICY, temperature=0.0)], r"temperature 0.0; must be > 0"),
+        ([Variant("x", POLICY, normalize="zscore")], r"variant 'x': normalize 'zscore' is unknown; allowed: none"),
         ([Variant("x", "", server="http://host:1")], r"server 'http://host:1'; must be a ws:// or wss:// URL"),
         ([], r"variants: none given"),
     ]
@@ -203,6 +204,9 @@ def test_evaluate_checks_first_runs_and_resumes_in_libero(tmp_path):
     eps = evaluate([BASE, MAPVLA], proto, out, workers=0, progress=False)
     assert sorted((e["variant"], e["trial"], e["steps"]) for e in eps) == [("base", 3, 10), ("mapvla", 3, 10)]
     assert all(e["queries"] == 2 for e in eps)  # replan 5: queries at steps 0 and 5
+    mem = next(e for e in eps if e["variant"] == "mapvla")
+    assert len(mem["d_mem_dims"]) == 2 and all(len(d) == 7 for d in mem["d_mem_dims"] + mem["d_base_dims"])
+    assert sum(mem["d_mem_dims"][0]) == pytest.approx(mem["d_mem"][0])
     again = evaluate([BASE, MAPVLA], proto, out, workers=0, progress=False)
     assert len(again) == 2 and len(read_episodes(out / EPISODES)) == 2
     stored = json.loads((out / "protocol.json").read_text())

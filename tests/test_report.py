@@ -83,6 +83,31 @@ def test_ensemble_distances_reach_the_report(tmp_path):
     assert (tmp_path / "report" / "ensemble_distances.png").is_file()
 
 
+def test_ensemble_options_recompute_alpha_from_the_logged_dimensions(tmp_path):
+    eps = _episodes()
+    for e in eps:
+        if e["variant"] == "mapvla":
+            # query 1: the memory chunk wins by the gripper alone (gap 5); query 2: the base wins on the arm by 1
+            e.update(d_mem_dims=[[1.0, 0.0], [2.5, 0.5]], d_base_dims=[[1.0, 5.0], [1.5, 0.5]])
+    _write(tmp_path / "main", eps)
+    std = {0: [0.5, 2.0], 1: [0.5, 2.0]}
+    data = write_report(tmp_path / "report", {"main": tmp_path / "main"}, "pytest", extra={"action_std": std})
+    opts = {r["option"]: r for r in data["ensemble_options"]}
+    paper = opts["paper (T = 1)"]
+    assert paper["queries"] == 40 and paper["memory_favoured"] == pytest.approx(0.5)
+    # sigmoid(5) ~ 0.993 is decisive and gripper-driven; sigmoid(-1) ~ 0.27 is not decisive
+    assert paper["decisive"] == pytest.approx(0.5) and paper["decisive_by_gripper"] == pytest.approx(1.0)
+    # a lower temperature makes the arm query decisive too; dropping the gripper leaves only the arm query
+    assert opts["T = 0.1"]["decisive"] == pytest.approx(1.0)
+    assert opts["T = 0.1"]["decisive_by_gripper"] == pytest.approx(0.5)
+    nog = opts["gripper column dropped (T = 1)"]
+    assert nog["memory_favoured"] == pytest.approx(0.0) and nog["decisive"] == pytest.approx(0.0)
+    # 1/std^2 = (4, 0.25): gaps 1.25 (gripper) and -4 (arm): only the arm query is decisive
+    st = opts["action_std (T = 1)"]
+    assert st["decisive"] == pytest.approx(0.5) and st["decisive_by_gripper"] == pytest.approx(0.0)
+    assert "decisive by gripper" in (tmp_path / "report" / "report.md").read_text()
+
+
 def test_tuning_report_table(tmp_path):
     rep = {
         "eval_on": "heldout",

@@ -104,14 +104,21 @@ def cmd_evaluate(a: argparse.Namespace) -> None:
     proto = dataclass_from_args(Protocol, a, "protocol")
     if a.server is None and a.policy is None:
         raise UserError("--policy is required (or --server ws://HOST:PORT to evaluate a running server)")
+    if a.server is not None and a.normalize != ["none"]:
+        raise UserError("--normalize is the server's setting with --server (mapvla serve --normalize ...)")
     variants = []
     for pert in a.perturbations:
         for m in a.modes:
-            name = m if pert == "none" else f"{m}@{pert}"
-            if a.server is not None:  # the server holds the policy and its memory
-                variants.append(Variant(name, a.policy or "", m, None, pert, a.temperature, server=a.server))
-            else:
-                variants.append(Variant(name, a.policy, m, None if m == "base" else a.library, pert, a.temperature))
+            # the ensemble's distance option only exists for the full method; each non-default one is a variant
+            # of its own ("mapvla+action_std"), paired with the others on the same episodes
+            for norm in a.normalize if m == "mapvla" else ["none"]:
+                name = m if norm == "none" else f"{m}+{norm}"
+                name = name if pert == "none" else f"{name}@{pert}"
+                if a.server is not None:  # the server holds the policy and its memory
+                    variants.append(Variant(name, a.policy or "", m, None, pert, a.temperature, server=a.server))
+                    continue
+                lib = None if m == "base" else a.library
+                variants.append(Variant(name, a.policy, m, lib, pert, a.temperature, normalize=norm))
     if a.server is None and any(v.library is None and v.mode != "base" for v in variants):
         raise UserError(f"modes {[m for m in a.modes if m != 'base']} need --library (a memory library folder)")
     eps = evaluate(
@@ -144,6 +151,15 @@ def cmd_report(a: argparse.Namespace) -> None:
 
         diag = library_diagnostics(a.library)
         extra = {"diagnostics": diag, "diagnostics_markdown": diagnostics_markdown(diag)}
+        from mapvla.offline.library import MemoryLibrary
+        from mapvla.online.augmented import task_action_std
+
+        lib = MemoryLibrary.load(a.library)
+        # the per-dimension scale of the ensemble's action_std option, per benchmark task, for the report's
+        # recomputed-alpha table
+        extra["action_std"] = {
+            int(t.task_id): task_action_std(t.actions).tolist() for t in lib.tasks if t.task_id is not None
+        }
         tuning = Path(a.library) / "tuning_report.json"
         if tuning.exists():
             extra["tuning_report"] = json.loads(tuning.read_text(encoding="utf-8"))
@@ -362,7 +378,15 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["base", "universal", "task", "stage", "mapvla"],
     )
     s.add_argument("--perturbations", nargs="+", default=["none"])
-    s.add_argument("--temperature", type=float, default=1.0)
+    s.add_argument("--temperature", type=float, default=1.0, help="ensembling temperature (mapvla; paper: 1)")
+    s.add_argument(
+        "--normalize",
+        nargs="+",
+        default=["none"],
+        choices=["none", "action_std"],
+        help="ensemble distance (mapvla): none (the paper) and/or action_std (each dimension over the demos' "
+        "action std); several give one paired variant each",
+    )
     s.add_argument("--workers", type=int, default=2, help="parallel workers, one CPU thread each (0: in this process)")
     s.add_argument("--backend", choices=["process", "inline", "ray"], default="process", help="where workers run")
     s.add_argument(

@@ -31,6 +31,9 @@ class EpisodeResult:
     d_base: list[float] = field(default_factory=list)
     d_mem_gripper: list[float] = field(default_factory=list)
     d_base_gripper: list[float] = field(default_factory=list)
+    # per query: the same two distances split by action dimension (A values each)
+    d_mem_dims: list[list[float]] = field(default_factory=list)
+    d_base_dims: list[list[float]] = field(default_factory=list)
     retrieval_distance: list[float] = field(default_factory=list)
     retrieval_ms: list[float] = field(default_factory=list)
     policy_ms: list[float] = field(default_factory=list)
@@ -78,6 +81,9 @@ def run_episode(
                     res.alphas.append(info["alpha"])
                     for key in ("d_mem", "d_base", "d_mem_gripper", "d_base_gripper"):
                         getattr(res, key).append(info[key])
+                    for key in ("d_mem_dims", "d_base_dims"):
+                        if key in info:  # a remote agent of an older server may not send them
+                            getattr(res, key).append(info[key])
                 if "distance" in info:
                     res.retrieval_distance.append(info["distance"])
                 res.retrieval_ms.append(info.get("retrieval_ms", 0.0))

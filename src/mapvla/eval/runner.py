@@ -77,6 +77,7 @@ class Variant:
     perturbation: str = "none"
     temperature: float = 1.0
     server: str | None = None
+    normalize: str = "none"  # the ensemble's distance (mapvla mode): "none" (the paper) or "action_std"
 
 
 @dataclass(frozen=True)
@@ -171,7 +172,10 @@ def protocol_identity(protocol: Protocol | dict) -> dict:
 
 
 def _variant_identity(v: dict) -> dict:
-    d = {k: v.get(k, getattr(Variant, k, None)) for k in ("policy", "mode", "library", "perturbation", "temperature")}
+    d = {
+        k: v.get(k, getattr(Variant, k, None))
+        for k in ("policy", "mode", "library", "perturbation", "temperature", "normalize")
+    }
     d["server"] = v.get("server")
     for k in ("policy", "library"):
         if d[k]:
@@ -189,7 +193,7 @@ def check_evaluation(
 
     ``init_states``: the number of init states of each task of the suite (default: read from LIBERO)."""
     from mapvla.envs.perturbations import get_perturbation
-    from mapvla.online.augmented import MODES
+    from mapvla.online.augmented import MODES, NORMALIZE
 
     if not variants:
         raise EvaluationError("variants: none given; evaluate needs at least one")
@@ -231,6 +235,8 @@ def check_evaluation(
             raise EvaluationError(f"{where}: mode {v.mode!r} is unknown; allowed: {', '.join(MODES)}")
         if not v.temperature > 0:
             raise EvaluationError(f"{where}: temperature {v.temperature}; must be > 0")
+        if v.normalize not in NORMALIZE:
+            raise EvaluationError(f"{where}: normalize {v.normalize!r} is unknown; allowed: {', '.join(NORMALIZE)}")
         try:
             get_perturbation(v.perturbation)
         except ValueError as e:
@@ -447,7 +453,9 @@ class EvalWorker:
             if v.library not in self.libraries:
                 self.libraries[v.library] = MemoryLibrary.load(v.library, fingerprint=policy.fingerprint())
             library = self.libraries[v.library]
-        agent = MemoryAugmentedPolicy(policy, library, AugmentConfig(mode=v.mode, temperature=v.temperature))
+        agent = MemoryAugmentedPolicy(
+            policy, library, AugmentConfig(mode=v.mode, temperature=v.temperature, normalize=v.normalize)
+        )
         return agent, library is not None
 
     def run(self, unit: Unit) -> dict:

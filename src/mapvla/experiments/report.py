@@ -218,6 +218,94 @@ def ensemble_stats(episodes: list[dict], variant: str = "mapvla") -> dict:
     }
 
 
+# The ensemble options recomputed on the logged queries: (label, temperature, per-dimension weighting)
+ENSEMBLE_OPTIONS = (
+    ("paper (T = 1)", 1.0, "none"),
+    ("T = 0.1", 0.1, "none"),
+    ("T = 10", 10.0, "none"),
+    ("action_std (T = 1)", 1.0, "action_std"),
+    ("gripper column dropped (T = 1)", 1.0, "no_gripper"),
+)
+
+
+def ensemble_options(
+    episodes: list[dict], action_std: dict[int, list[float]] | None = None, variant: str = "mapvla"
+) -> list[dict]:
+    """Alpha recomputed under each of :data:`ENSEMBLE_OPTIONS` on the very chunks a run logged.
+
+    Every MAP-VLA query logs its two chunks' squared distances to the reference per action dimension
+    (``d_mem_dims``, ``d_base_dims``); a temperature ``T`` and per-dimension weights ``w`` give
+    ``alpha = sigmoid(sum_a w_a (d_base_a - d_mem_a) / T)`` exactly, without rerunning the policy. What it
+    cannot say is how a rollout would go on from a different blend (that needs its own evaluation, e.g.
+    ``mapvla evaluate --normalize none action_std``). ``action_std``: per benchmark task, the std of each
+    action dimension over the library's demonstrations (the weights are ``1 / std^2``); queries of a task
+    without one are left out of that option. Per option: the queries it covers, mean alpha, the fraction in
+    which the memory chunk gets the larger weight, the fraction of decisive queries (alpha < 0.1 or > 0.9),
+    and of those the fraction the gripper column decides (it carries over half of the weighted gap).
+    """
+    rows = [
+        (int(e.get("task", -1)), np.asarray(dm, dtype=np.float64), np.asarray(db, dtype=np.float64))
+        for e in episodes
+        if e.get("variant") == variant
+        for dm, db in zip(e.get("d_mem_dims", []), e.get("d_base_dims", []), strict=False)
+    ]
+    if not rows:
+        return []
+    from mapvla.online.ensemble import stable_sigmoid
+
+    out = []
+    for label, temperature, weighting in ENSEMBLE_OPTIONS:
+        gaps, grips = [], []
+        for task, dm, db in rows:
+            w = np.ones_like(dm)
+            if weighting == "action_std":
+                if not action_std or task not in action_std:
+                    continue
+                w = 1.0 / np.square(np.asarray(action_std[task], dtype=np.float64))
+            elif weighting == "no_gripper":
+                w[-1] = 0.0
+            diff = (db - dm) * w
+            gaps.append(diff.sum())
+            grips.append(diff[-1])
+        if not gaps:
+            continue
+        gap, grip = np.asarray(gaps), np.asarray(grips)
+        alpha = stable_sigmoid(gap / temperature)
+        decisive = np.abs(alpha - 0.5) > 0.4
+        by_gripper = np.abs(grip) > 0.5 * np.abs(gap)
+        out.append(
+            {
+                "option": label,
+                "temperature": temperature,
+                "weighting": weighting,
+                "queries": int(len(gap)),
+                "alpha_mean": float(alpha.mean()),
+                "memory_favoured": float(np.mean(alpha > 0.5)),
+                "decisive": float(np.mean(decisive)),
+                "decisive_by_gripper": float(np.mean(by_gripper[decisive])) if decisive.any() else None,
+            }
+        )
+    return out
+
+
+def ensemble_options_markdown(rows: list[dict]) -> str:
+    lines = [
+        "Alpha recomputed on the same logged queries under other ensemble settings (the chunks are the run's; "
+        "how the rollouts would continue is not simulated). Decisive: alpha < 0.1 or > 0.9; by gripper: the "
+        "gripper column carries over half of the weighted distance gap.",
+        "",
+        "| Setting | queries | mean alpha | memory favoured | decisive | decisive by gripper |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        g = r["decisive_by_gripper"]
+        lines.append(
+            f"| {r['option']} | {r['queries']} | {r['alpha_mean']:.3f} | {100 * r['memory_favoured']:.1f}% | "
+            f"{100 * r['decisive']:.1f}% | " + ("–" if g is None else f"{100 * g:.1f}%") + " |"
+        )
+    return "\n".join(lines)
+
+
 def plot_ensemble(episodes: list[dict], path: Path, variant: str = "mapvla") -> bool:
     """Histogram of d_base - d_mem (whole chunk) and of its gripper-column part."""
     arrays = _ensemble_arrays(episodes, variant)
@@ -508,6 +596,10 @@ def write_report(
             if plot_ensemble(sec.episodes, out / "ensemble_distances.png"):
                 md += ["![ensemble distances](ensemble_distances.png)", ""]
         data["ensemble"] = ens
+        options = ensemble_options(sec.episodes, extra.get("action_std"))
+        if options:
+            md += [ensemble_options_markdown(options), ""]
+        data["ensemble_options"] = options
         for v, j in jumps.items():
             if j:
                 md += [

@@ -27,6 +27,10 @@ from mapvla.shared.features import StateFeatures
 from mapvla.shared.schema import Observation, TaskIdentity
 
 MODES = ("base", "universal", "task", "stage", "mapvla")
+# how the ensemble measures the two chunks' distances to the reference actions: "none" is the paper's plain
+# squared L2; "action_std" divides every action dimension by the std of that dimension over the task's
+# demonstration actions in the library (a documented option, never the default)
+NORMALIZE = ("none", "action_std")
 
 
 @dataclass(frozen=True)
@@ -35,12 +39,15 @@ class AugmentConfig:
     window: int | None = None  # W; None: the library's setting
     temperature: float = 1.0  # alpha = softmax(-d / temperature); 1.0 is the paper's formula
     num_steps: int | None = None  # Euler steps; None: the policy's default
+    normalize: str = "none"  # ensemble distance: "none" (the paper) or "action_std" (see NORMALIZE)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"unknown mode {self.mode!r}; choose one of {MODES}")
         if self.temperature <= 0:
             raise ValueError("temperature must be > 0")
+        if self.normalize not in NORMALIZE:
+            raise ValueError(f"unknown normalize {self.normalize!r}; choose one of {NORMALIZE}")
 
 
 class MemoryAugmentedPolicy:
@@ -63,6 +70,7 @@ class MemoryAugmentedPolicy:
         feats = library.settings.get("retrieval_features") if library else None
         self.features = StateFeatures.from_dict(feats) if feats else DEFAULT_RETRIEVAL_FEATURES
         self._retrievers: dict[int, Retriever] = {}
+        self._scales: dict[int, np.ndarray] = {}
         self.task_pos: int | None = None
         self.stage = 0
         self.history: list[np.ndarray] = []
@@ -100,6 +108,15 @@ class MemoryAugmentedPolicy:
                 t.states, t.labels, window=self.window, features=self.features, demo_actions=t.actions
             )
         return self._retrievers[pos]
+
+    def action_scale(self) -> np.ndarray | None:
+        """The ensemble's per-dimension scale for the current task (None: the paper's plain distance)."""
+        if self.config.normalize == "none":
+            return None
+        pos = self.task_pos
+        if pos not in self._scales:
+            self._scales[pos] = task_action_std(self.library.tasks[pos].actions)
+        return self._scales[pos]
 
     # ------------------------------------------------------------------ one query
     @torch.no_grad()
@@ -139,18 +156,31 @@ class MemoryAugmentedPolicy:
             )
             out = pol.sample_actions(both, inp.repeat(2), noise.repeat(2, 1, 1), steps).cpu().numpy()
             a_base, a_mem = out[0], out[1]
-            chunk, alpha = ensemble(a_mem, a_base, ref, temperature=self.config.temperature)
-            # the distances behind alpha, whole chunk and gripper column alone (the last action dimension):
-            # logged so that the report can show whether alpha moves only when the chunks disagree on the gripper
+            chunk, alpha = ensemble(a_mem, a_base, ref, temperature=self.config.temperature, scale=self.action_scale())
+            # the distances behind alpha (plain squared L2): whole chunk, gripper column alone (the last action
+            # dimension) and per action dimension, logged so that the report can show whether alpha moves only
+            # when the chunks disagree on the gripper, and recompute alpha under another temperature or scale
+            dm = np.sum((a_mem - ref) ** 2, axis=0, dtype=np.float64)
+            db = np.sum((a_base - ref) ** 2, axis=0, dtype=np.float64)
             info.update(
                 alpha=float(alpha),
-                d_mem=float(np.sum((a_mem - ref) ** 2)),
-                d_base=float(np.sum((a_base - ref) ** 2)),
-                d_mem_gripper=float(np.sum((a_mem[:, -1] - ref[:, -1]) ** 2)),
-                d_base_gripper=float(np.sum((a_base[:, -1] - ref[:, -1]) ** 2)),
+                d_mem=float(dm.sum()),
+                d_base=float(db.sum()),
+                d_mem_gripper=float(dm[-1]),
+                d_base_gripper=float(db[-1]),
+                d_mem_dims=dm.tolist(),
+                d_base_dims=db.tolist(),
             )
         info["policy_ms"] = (time.perf_counter() - t1) * 1e3
         self.last_info = info
         if isinstance(chunk, torch.Tensor):
             chunk = chunk.cpu().numpy()
         return np.asarray(chunk, dtype=np.float32)
+
+
+def task_action_std(actions, floor: float = 1e-3) -> np.ndarray:
+    """Per-dimension std of a task's demonstration actions (``[(T_i, A)]``), at least ``floor``: the scale of
+    the ``action_std`` ensemble option. The floor keeps a dimension the demonstrations never move (a constant
+    column) from dividing by zero; it is far below the std of any dimension the experts use."""
+    a = np.concatenate([np.asarray(x, dtype=np.float64) for x in actions], axis=0)
+    return np.maximum(a.std(axis=0), floor)

@@ -8,6 +8,10 @@ With ``d_mem = ||A_mem - A_ref||^2`` and ``d_base = ||A_base - A_ref||^2`` (squa
 
 The logistic form is what is computed: it never divides 0 by 0 when both distances are large, gives
 exactly 0.5 for equal distances, and saturates to exactly 0 or 1.
+
+Option (not the paper's; off by default): ``scale``, one positive value per action dimension, measures both
+distances in units of it (``||(A - A_ref) / scale||^2``), e.g. the demonstrations' per-dimension action std,
+so that a dimension with a large range (the gripper, +-1) does not decide alpha on its own.
 """
 
 from __future__ import annotations
@@ -64,12 +68,22 @@ def _logit(a_mem: np.ndarray, a_base: np.ndarray, a_ref: np.ndarray, temperature
         return diff / temperature
 
 
-def ensemble(a_mem, a_base, a_ref, temperature: float = 1.0) -> tuple[np.ndarray, float | np.ndarray]:
+def _as_scale(scale, action_dim: int) -> np.ndarray:
+    arr = np.asarray(scale, dtype=np.float64)
+    if arr.shape != (action_dim,):
+        raise ValueError(f"ensemble: scale must have one value per action dimension ({action_dim},), got {arr.shape}")
+    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise ValueError(f"ensemble: scale must be finite and > 0 in every dimension, got {arr.tolist()}")
+    return arr
+
+
+def ensemble(a_mem, a_base, a_ref, temperature: float = 1.0, scale=None) -> tuple[np.ndarray, float | np.ndarray]:
     """Blend two action chunks by their agreement with the retrieved demonstration's actions.
 
     ``a_mem``, ``a_base``: ``(H, A)`` chunks (memory-prompt and base-prompt predictions) or ``(B, H, A)``
     batches; ``a_ref``: the reference chunk, the same shape (or one ``(H, A)`` chunk for a whole batch).
-    ``temperature`` ``T > 0`` divides the distances (the paper uses 1). Returns ``(action, alpha)``:
+    ``temperature`` ``T > 0`` divides the distances (the paper uses 1); ``scale`` (``(A,)``, > 0; None: the
+    paper's plain distance) divides every action dimension before the distances. Returns ``(action, alpha)``:
     ``alpha`` is a float for one chunk and a ``(B,)`` array for a batch; ``action`` has ``a_mem``'s shape.
     """
     m = _as_chunks(a_mem, "a_mem")
@@ -86,7 +100,11 @@ def ensemble(a_mem, a_base, a_ref, temperature: float = 1.0) -> tuple[np.ndarray
     t = float(temperature)
     if not math.isfinite(t) or t <= 0:
         raise ValueError(f"ensemble: temperature must be finite and > 0, got {temperature!r}")
-    alpha = stable_sigmoid(_logit(m, b, r, t))
+    if scale is None:
+        alpha = stable_sigmoid(_logit(m, b, r, t))
+    else:
+        sc = _as_scale(scale, m.shape[-1])
+        alpha = stable_sigmoid(_logit(m / sc, b / sc, r / sc, t))
     w = alpha[..., None, None]
     action = w * m + (1.0 - w) * b
     if m.ndim == 2:

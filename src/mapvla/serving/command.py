@@ -61,6 +61,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         help="noise seed of a connection's first episode when the client sends none (episode n gets seed + n)",
     )
     parser.add_argument("--temperature", type=float, default=d.temperature, help="ensembling temperature (mapvla)")
+    parser.add_argument(
+        "--normalize",
+        choices=["none", "action_std"],
+        default=d.normalize,
+        help="ensemble distance (mapvla): none (the paper) or action_std (per-dimension demo action std)",
+    )
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--device", default="cpu", help="torch device for the policy (default cpu)")
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
@@ -110,6 +116,7 @@ def build_server(args: argparse.Namespace):
         client_replan=args.client_replan,
         seed=args.seed,
         temperature=args.temperature,
+        normalize=args.normalize,
     )
     return PolicyServer(policy, library, session, ServerConfig(host=args.host, port=args.port))
 

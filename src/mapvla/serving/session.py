@@ -74,6 +74,7 @@ class SessionConfig:
     client_replan: int = 5  # actions a client executes per query when it sends no observed states
     seed: int = 0  # episode n of a connection without __seed__ gets seed + n
     temperature: float = 1.0
+    normalize: str = "none"  # the ensemble's distance: "none" (the paper) or "action_std"
 
     def __post_init__(self) -> None:
         if self.unknown_task not in UNKNOWN_TASK_CHOICES:
@@ -82,7 +83,18 @@ class SessionConfig:
             raise InputError(f"rest_tolerance must be finite, got {self.rest_tolerance!r}")
         if not 1 <= int(self.client_replan) <= 1000:
             raise InputError(f"client_replan must be in 1..1000, got {self.client_replan!r}")
-        AugmentConfig(mode=self.mode, temperature=self.temperature)  # validates mode and temperature
+        try:  # validates mode, temperature and normalize
+            AugmentConfig(mode=self.mode, temperature=self.temperature, normalize=self.normalize)
+        except ValueError as e:
+            raise InputError(str(e)) from None
+
+
+def _plain(v) -> bool:
+    """A value of an agent's query info that goes on the wire: a scalar, or a flat list of numbers (the
+    per-dimension ensemble distances)."""
+    if isinstance(v, (int, float, str, bool)):
+        return True
+    return isinstance(v, list) and all(isinstance(x, (int, float)) for x in v)
 
 
 class SharedModel:
@@ -96,7 +108,7 @@ class SharedModel:
         self.policy = policy
         self.library = library
         self.config = config
-        self.augment = AugmentConfig(mode=config.mode, temperature=config.temperature)
+        self.augment = AugmentConfig(mode=config.mode, temperature=config.temperature, normalize=config.normalize)
         # builds one agent up front: a library that does not fit the mode fails here, before any client connects
         MemoryAugmentedPolicy(policy, library, self.augment)
         self.matcher = TaskMatcher(library.tasks if library is not None else [])
@@ -351,7 +363,7 @@ class Session:
         self.stats.queries += 1
         return {
             "actions": np.ascontiguousarray(chunk, dtype=np.float32),
-            "memory": {k: v for k, v in agent.last_info.items() if isinstance(v, (int, float, str, bool))},
+            "memory": {k: v for k, v in agent.last_info.items() if _plain(v)},
             "episode": {
                 "index": ep.index,
                 "query": ep.queries - 1,
