@@ -102,6 +102,8 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if not (a.dataset / "meta" / "info.json").exists():
         p.error(f"{a.dataset}: not a dataset (no meta/info.json)")
+    if a.verify and not a.manifest.is_file():
+        p.error(f"{a.manifest}: no such manifest to verify against (write it first: drop --verify)")
     got = describe(a.dataset)
     if not a.verify:
         write_json(a.manifest, got)
