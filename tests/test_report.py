@@ -127,3 +127,15 @@ def test_tuning_report_table(tmp_path):
     md = (tmp_path / "r" / "report.md").read_text()
     assert "measured on held-out demonstrations" in md
     assert "| stage | 3 | 0.4000 | 0.3000 | -25.0% | 1/2 | 0.03, 0.26 |" in md
+
+
+def test_ensemble_option_variants_are_paired_with_base_and_mapvla(tmp_path):
+    eps = [e for e in _episodes() if e["variant"] in ("base", "mapvla")]
+    eps += [{**e, "variant": "mapvla+action_std", "success": e["trial"] < 9} for e in eps if e["variant"] == "base"]
+    _write(tmp_path / "main", eps)
+    data = write_report(tmp_path / "report", {"main": tmp_path / "main"}, "pytest")
+    opt = data["paired_ensemble_options"]
+    assert set(opt) == {"mapvla+action_std vs base", "mapvla+action_std vs mapvla"}
+    assert opt["mapvla+action_std vs base"]["difference"] == pytest.approx(0.4)  # 9/10 vs 5/10 per task
+    assert opt["mapvla+action_std vs mapvla"]["difference"] == pytest.approx(0.1)  # 9/10 vs 8/10
+    assert "Other ensemble settings" in (tmp_path / "report" / "report.md").read_text()

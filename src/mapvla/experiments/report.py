@@ -519,6 +519,18 @@ def write_report(
         if paired_md:
             md += [paired_md, ""]
         data["paired_main"] = paired
+        # variants of the full method with another ensemble setting (``mapvla+action_std``), run into the same
+        # folder: paired with the base and with the paper's MAP-VLA on the same episodes
+        options = sorted(v for v in sec.cells if v.startswith("mapvla+") and "@" not in v)
+        if options:
+            md += ["Other ensemble settings of MAP-VLA, on the same (task, init state, seed):", ""]
+            md += [task_table(sec, ["base", "mapvla", *options], ABLATION_LABELS), ""]
+            opt_md, opt = paired_rows(
+                sec, [(b, v) for v in options for b in ("base", "mapvla") if b in sec.cells], ABLATION_LABELS
+            )
+            if opt_md:
+                md += [opt_md, ""]
+            data["paired_ensemble_options"] = opt
         plot_tasks(sec, ["base", "mapvla"], out / "main_per_task.png", ABLATION_LABELS, "success per task")
         md += ["![per task](main_per_task.png)", ""]
         md = blocks.setdefault(2, [])
