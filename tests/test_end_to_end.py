@@ -141,3 +141,18 @@ def test_report_links_rollout_videos(tmp_path):
     write_report(tmp_path, {}, "pytest", extra={"videos": videos})
     text = (tmp_path / "report.md").read_text()
     assert "[rollout_task5_trial0_failure.mp4](rollout_task5_trial0_failure.mp4): task 5, trial 0, failure" in text
+
+
+def test_library_report_extras_carry_diagnostics_action_std_and_tuning(pipeline):
+    from mapvla.experiments.diagnostics import library_diagnostics, library_report_extras
+    from mapvla.offline.library import MemoryLibrary
+    from mapvla.online.augmented import task_action_std
+
+    root = pipeline[0]
+    extra = library_report_extras(root / "memory")
+    assert extra["diagnostics"] == library_diagnostics(root / "memory")
+    lib = MemoryLibrary.load(root / "memory")
+    # the pipeline's memory holds libero_10 task 0: its std per action dimension, keyed by the benchmark id
+    assert extra["action_std"] == {int(t.task_id): task_action_std(t.actions).tolist() for t in lib.tasks}
+    assert list(extra["action_std"]) == [0] and len(extra["action_std"][0]) == 7
+    assert ("tuning_report" in extra) == (root / "memory" / "tuning_report.json").exists()

@@ -147,22 +147,9 @@ def cmd_report(a: argparse.Namespace) -> None:
     sections = {k: getattr(a, k) for k in ("main", "perturbations", "fewshot") if getattr(a, k)}
     extra = {}
     if a.library:
-        from mapvla.experiments.diagnostics import diagnostics_markdown, library_diagnostics
+        from mapvla.experiments.diagnostics import library_report_extras
 
-        diag = library_diagnostics(a.library)
-        extra = {"diagnostics": diag, "diagnostics_markdown": diagnostics_markdown(diag)}
-        from mapvla.offline.library import MemoryLibrary
-        from mapvla.online.augmented import task_action_std
-
-        lib = MemoryLibrary.load(a.library)
-        # the per-dimension scale of the ensemble's action_std option, per benchmark task, for the report's
-        # recomputed-alpha table
-        extra["action_std"] = {
-            int(t.task_id): task_action_std(t.actions).tolist() for t in lib.tasks if t.task_id is not None
-        }
-        tuning = Path(a.library) / "tuning_report.json"
-        if tuning.exists():
-            extra["tuning_report"] = json.loads(tuning.read_text(encoding="utf-8"))
+        extra = library_report_extras(a.library)
     write_report(a.out, sections, a.command_line, extra=extra)
     print(f"report: {Path(a.out) / 'report.md'}")
 
@@ -378,12 +365,14 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["base", "universal", "task", "stage", "mapvla"],
     )
     s.add_argument("--perturbations", nargs="+", default=["none"])
+    from mapvla.online.augmented import NORMALIZE
+
     s.add_argument("--temperature", type=float, default=1.0, help="ensembling temperature (mapvla; paper: 1)")
     s.add_argument(
         "--normalize",
         nargs="+",
         default=["none"],
-        choices=["none", "action_std"],
+        choices=NORMALIZE,
         help="ensemble distance (mapvla): none (the paper) and/or action_std (each dimension over the demos' "
         "action std); several give one paired variant each",
     )

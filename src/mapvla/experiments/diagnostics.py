@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -122,10 +123,30 @@ def record_videos(policy_ck, library_dir, protocol, out_dir, count: int = 2, max
     return made
 
 
-def library_diagnostics(library_dir) -> dict:
-    """Segmentation agreement and leave-one-demo-out stage-retrieval accuracy of a library (JSON-able)."""
-    lib = MemoryLibrary.load(library_dir)
+def library_diagnostics(library) -> dict:
+    """Segmentation agreement and leave-one-demo-out stage-retrieval accuracy of a library (JSON-able):
+    a :class:`MemoryLibrary`, or its folder."""
+    lib = library if isinstance(library, MemoryLibrary) else MemoryLibrary.load(library)
     return {"segmentation": segmentation_agreement(lib), "retrieval": retrieval_accuracy(lib)}
+
+
+def library_report_extras(library_dir) -> dict:
+    """What the report takes from a memory library: its diagnostics (and their tables), the per-task action std
+    of the ensemble's ``action_std`` option (by benchmark task id, for the recomputed-alpha table) and the
+    tuning report when the library has one. ``mapvla report --library`` and ``mapvla run`` both use it."""
+    from mapvla.online.augmented import task_action_std
+
+    lib = MemoryLibrary.load(library_dir)
+    diag = library_diagnostics(lib)
+    extra = {
+        "diagnostics": diag,
+        "diagnostics_markdown": diagnostics_markdown(diag),
+        "action_std": {int(t.task_id): task_action_std(t.actions).tolist() for t in lib.tasks if t.task_id is not None},
+    }
+    tuning = Path(library_dir) / "tuning_report.json"
+    if tuning.exists():
+        extra["tuning_report"] = json.loads(tuning.read_text(encoding="utf-8"))
+    return extra
 
 
 def diagnostics_markdown(diag: dict) -> str:

@@ -312,12 +312,9 @@ def run(cfg: RunConfig, command: str | None = None) -> dict:
     report_dir = Path(cfg.report) if cfg.report else work / "report"
     extra = {"wall_seconds": round(time.time() - t0, 1), "run_config": dataclasses.asdict(cfg)}
     if "main" in cfg.experiments:
-        from mapvla.experiments.diagnostics import diagnostics_markdown, library_diagnostics
+        from mapvla.experiments.diagnostics import library_report_extras
 
-        extra["diagnostics"] = library_diagnostics(library)
-        extra["diagnostics_markdown"] = diagnostics_markdown(extra["diagnostics"])
-        if (Path(library) / "tuning_report.json").exists():
-            extra["tuning_report"] = json.loads((Path(library) / "tuning_report.json").read_text(encoding="utf-8"))
+        extra.update(library_report_extras(library))
     if cfg.videos and "main" in cfg.experiments:
         from mapvla.experiments.diagnostics import record_videos
 

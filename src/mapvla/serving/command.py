@@ -13,7 +13,7 @@ import importlib.util
 import logging
 from pathlib import Path
 
-from mapvla.online.augmented import MODES
+from mapvla.online.augmented import MODES, NORMALIZE
 from mapvla.serving.session import UNKNOWN_TASK_CHOICES, SessionConfig
 from mapvla.shared.errors import InputError, UserError
 
@@ -63,7 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--temperature", type=float, default=d.temperature, help="ensembling temperature (mapvla)")
     parser.add_argument(
         "--normalize",
-        choices=["none", "action_std"],
+        choices=NORMALIZE,
         default=d.normalize,
         help="ensemble distance (mapvla): none (the paper) or action_std (per-dimension demo action std)",
     )
