@@ -68,18 +68,18 @@ def main(argv=None) -> int:
         chosen += own if a.demos_per_task is None else own[: a.demos_per_task]
     split = split_episodes(chosen, a.holdout)
     policy = load_policy(a.policy, device="cpu")
-    size, cams = policy.config.image_size, policy.config.cameras
-    train = [ds.episode(i, images=True, image_size=size) for i in split.train_ids]
-    held = [ds.episode(i, images=True, image_size=size) for i in split.heldout_ids]
+    cams, fr = policy.config.cameras, policy.frame_transform()
+    train = [ds.episode(i, images=True, resize=fr) for i in split.train_ids]
+    held = [ds.episode(i, images=True, resize=fr) for i in split.heldout_ids]
     mcfg = MemoryConfig()
     grouped = group_by_task(train)
     ordered = [ep for eps in grouped.values() for ep in eps]
     memories = segment_tasks(ordered, mcfg)
-    frames = FrameSet.from_episodes(ordered, size, cams)
+    frames = FrameSet.from_episodes(ordered, cams)
     ep_task = np.concatenate([np.full(len(eps), t, dtype=np.int64) for t, eps in enumerate(grouped.values())])
     f_task, f_stage = ep_task[frames.episode], np.concatenate([lab for m in memories for lab in m.labels])
     h_pos, h_labels = label_heldout(memories, held, mcfg)
-    hframes = FrameSet.from_episodes(held, size, cams)
+    hframes = FrameSet.from_episodes(held, cams)
     h_task, h_stage = h_pos[hframes.episode], np.concatenate(h_labels)
     stages = tuple(m.num_stages for m in memories)
     lay = PromptLayout(a.granularity, stages)

@@ -88,8 +88,11 @@ def tiny_config():
 @pytest.fixture(scope="session")
 def tiny_frames(tiny_config):
     from mapvla.data.frames import FrameSet
+    from mapvla.policies.pi0tiny.processing import frame_resize
 
-    return FrameSet.from_episodes(synthetic_episodes(), tiny_config.image_size, tiny_config.cameras)
+    return FrameSet.from_episodes(
+        synthetic_episodes(), tiny_config.cameras, resize=frame_resize(tiny_config.image_size)
+    )
 
 
 @pytest.fixture(scope="session")

@@ -18,6 +18,7 @@ from mapvla.offline.tuning import TuneConfig
 from mapvla.online.augmented import AugmentConfig, MemoryAugmentedPolicy
 from mapvla.policies import load_policy
 from mapvla.policies.pi0tiny import Pi0TinyConfig
+from mapvla.policies.pi0tiny.processing import frame_resize
 from mapvla.policies.pi0tiny.training import TrainConfig, read_log, train_policy
 
 DATA = Path(__file__).parent / "data" / "libero10_tiny"
@@ -39,7 +40,7 @@ CFG = Pi0TinyConfig(
 def pipeline(tmp_path_factory):
     root = tmp_path_factory.mktemp("e2e")
     ds = open_dataset(DATA)
-    frames = ds.load_frames(image_size=CFG.image_size, cameras=CFG.cameras)
+    frames = ds.load_frames(resize=frame_resize(CFG.image_size), cameras=CFG.cameras)
     train_policy(
         frames,
         root / "policy",
@@ -48,7 +49,7 @@ def pipeline(tmp_path_factory):
         progress=False,
     )
     policy = load_policy(root / "policy" / "checkpoint", device="cpu")
-    episodes = [ds.episode(i, images=True, image_size=CFG.image_size) for i in ds.episode_indices]
+    episodes = [ds.episode(i, images=True, resize=policy.frame_transform()) for i in ds.episode_indices]
     build_memory(
         policy,
         episodes,

@@ -54,7 +54,8 @@ def policies(checkpoints):
 @pytest.fixture(scope="module")
 def frames(dataset):
     """Eight consecutive frames of the first episode at the checkpoints' camera resolution."""
-    full = dataset.load_frames(dataset.episode_indices[:1], image_size=128)
+    full = dataset.load_frames(dataset.episode_indices[:1])  # stored at 128 px, the checkpoints' resolution
+    assert full.images["agentview"].shape[1:] == (128, 128, 3)
     idx = np.arange(40, 48)
     return FrameSet(
         images={c: v[idx] for c, v in full.images.items()},
@@ -331,7 +332,7 @@ def test_one_libero_episode_with_the_memory_augmented_reduced_pi0(tmp_path, data
 
     p = policies["pi0"]
     ids = [i for i in dataset.episode_indices if dataset.meta(i).task_id == 5][:2]
-    episodes = [dataset.episode(i, images=True, image_size=p.config.image_size) for i in ids]
+    episodes = [dataset.episode(i, images=True, resize=p.frame_transform()) for i in ids]
     cfg = MemoryConfig(tune=TuneConfig(steps=2, batch_size=4, warmup_steps=1, checkpoint_every=10**6))
     lib = build_memory(p, episodes, tmp_path / "memory", cfg, progress=False)
     agent = MemoryAugmentedPolicy(p, lib, AugmentConfig(mode="mapvla"))

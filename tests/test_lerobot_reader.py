@@ -101,7 +101,9 @@ def test_metadata_iterates_without_decoding_video(written, monkeypatch):
 def test_load_frames(written, tmp_path):
     root, eps, _, _ = written
     ds = open_dataset(root)
-    fs = ds.load_frames(episodes=[3, 1], image_size=16)
+    from mapvla.policies.pi0tiny.processing import frame_resize, resize_uint8
+
+    fs = ds.load_frames(episodes=[3, 1], resize=frame_resize(16))
     n = len(eps[3]) + len(eps[1])
     assert len(fs) == n and fs.images["agentview"].shape == (n, 16, 16, 3)
     np.testing.assert_array_equal(fs.states[: len(eps[3])], eps[3].states)
@@ -109,11 +111,9 @@ def test_load_frames(written, tmp_path):
     assert fs.episode_ids == [3, 1] and fs.episode_tasks == [1, 1] and fs.instructions == [eps[3].instruction]
     np.testing.assert_array_equal(fs.frame[: len(eps[3])], np.arange(len(eps[3])))
     np.testing.assert_array_equal(fs.stages[: len(eps[3])], eps[3].stages)
-    from mapvla.policies.pi0tiny.processing import resize_uint8
-
     ref = resize_uint8(ds.episode(3).images["wrist"], 16)
     np.testing.assert_array_equal(fs.images["wrist"][: len(eps[3])], ref)
-    mm = ds.load_frames(image_size=SIZE, cameras=["agentview"], out_dir=tmp_path / "mm")
+    mm = ds.load_frames(cameras=["agentview"], out_dir=tmp_path / "mm")
     assert isinstance(mm.images["agentview"], np.memmap) and (tmp_path / "mm" / "agentview.npy").exists()
     assert len(mm) == ds.num_frames
     no_img = ds.load_frames(images=False)
@@ -131,11 +131,11 @@ def test_load_frames_takes_the_policy_resize(written):
     assert native.images["wrist"].shape == (len(eps[0]), SIZE, SIZE, 3)
     np.testing.assert_array_equal(native.images["wrist"], ds.episode(0).images["wrist"])
     given = ds.load_frames(episodes=[0, 2], resize=functools.partial(resize_uint8, size=8))
-    legacy = ds.load_frames(episodes=[0, 2], image_size=8)  # the keyword builds the same resize
     for cam in ("agentview", "wrist"):
-        np.testing.assert_array_equal(given.images[cam], legacy.images[cam])
-    with pytest.raises(DatasetError, match="pass resize= or image_size=, not both"):
-        ds.load_frames(image_size=8, resize=lambda f: f)
+        ref = np.concatenate([resize_uint8(ds.episode(i).images[cam], 8) for i in (0, 2)])
+        np.testing.assert_array_equal(given.images[cam], ref)
+    with pytest.raises(TypeError):  # the data layer has no image size of its own any more
+        ds.load_frames(image_size=8)
     with pytest.raises(DatasetError, match=r"the resize must map .* it gave \(32, 32, 3\)"):
         ds.load_frames(resize=lambda f: f[0])
 
@@ -149,7 +149,9 @@ def test_reads_foreign_dataset_with_png_images(tmp_path):
     np.testing.assert_array_equal(r.images["agentview"], imgs[5:])
     np.testing.assert_array_equal(r.states, states[5:])
     assert r.instruction == "pick it" and r.stages is None
-    fs = ds.load_frames(image_size=4)
+    from mapvla.policies.pi0tiny.processing import frame_resize
+
+    fs = ds.load_frames(resize=frame_resize(4))
     assert fs.images["agentview"].shape == (9, 4, 4, 3)
 
 
@@ -208,10 +210,12 @@ def test_frame_set_from_episodes_takes_the_policy_resize(written):
     root, eps, _, _ = written
     loaded = list(open_dataset(root).episodes([0, 1]))
     given = FrameSet.from_episodes(loaded, cameras=("wrist",), resize=functools.partial(resize_uint8, size=8))
-    legacy = FrameSet.from_episodes(loaded, 8, ("wrist",))  # positional image_size, as existing callers pass it
-    np.testing.assert_array_equal(given.images["wrist"], legacy.images["wrist"])
+    ref = np.concatenate([resize_uint8(e.images["wrist"], 8) for e in loaded])
+    np.testing.assert_array_equal(given.images["wrist"], ref)
     assert given.images["wrist"].shape == (len(eps[0]) + len(eps[1]), 8, 8, 3)
     native = FrameSet.from_episodes(loaded, cameras=("wrist",))
     np.testing.assert_array_equal(native.images["wrist"][: len(eps[0])], loaded[0].images["wrist"])
-    with pytest.raises(ValueError, match="pass resize= or image_size=, not both"):
-        FrameSet.from_episodes(loaded, 8, ("wrist",), resize=lambda f: f)
+    with pytest.raises(
+        ValueError, match=r"cameras must be a sequence of camera names, got 8 \(to resize, pass resize="
+    ):
+        FrameSet.from_episodes(loaded, 8)  # the removed positional image size

@@ -72,19 +72,19 @@ def run():
     chosen = [m for t in TASKS for m in [x for x in metas if x.task_id == t][:DEMOS_PER_TASK]]
     split = split_episodes(chosen, 1)
     policy = Pi0TinyPolicy.from_pretrained(POLICY)
-    size, cams = policy.config.image_size, policy.config.cameras
-    train = [ds.episode(i, images=True, image_size=size) for i in split.train_ids]
-    held = [ds.episode(i, images=True, image_size=size) for i in split.heldout_ids]
+    cams, fr = policy.config.cameras, policy.frame_transform()
+    train = [ds.episode(i, images=True, resize=fr) for i in split.train_ids]
+    held = [ds.episode(i, images=True, resize=fr) for i in split.heldout_ids]
     mcfg = MemoryConfig()
     grouped = group_by_task(train)
     ordered = [ep for eps in grouped.values() for ep in eps]
     memories = segment_tasks(ordered, mcfg)
     task_ids = np.array([m.task_id for m in memories])
     ep_pos = np.concatenate([np.full(len(eps), t, dtype=np.int64) for t, eps in enumerate(grouped.values())])
-    frames = FrameSet.from_episodes(ordered, size, cams)
+    frames = FrameSet.from_episodes(ordered, cams)
     f_pos, f_stage = ep_pos[frames.episode], np.concatenate([lab for m in memories for lab in m.labels])
     h_pos, h_labels = label_heldout(memories, held, mcfg)
-    hframes = FrameSet.from_episodes(held, size, cams)
+    hframes = FrameSet.from_episodes(held, cams)
     hf_pos, hf_stage = h_pos[hframes.episode], np.concatenate(h_labels)
     std = float(policy.action_norm.std[DIM])
     frames, hframes = offset(frames, task_ids[f_pos], std), offset(hframes, task_ids[hf_pos], std)

@@ -10,7 +10,7 @@ from mapvla.policies.base import VLAPolicy
 from mapvla.policies.checkpoint import CheckpointError
 from mapvla.policies.pi0tiny import Pi0TinyConfig, Pi0TinyPolicy
 from mapvla.policies.pi0tiny.modeling import suffix_attention_mask
-from mapvla.policies.pi0tiny.processing import HashTokenizer
+from mapvla.policies.pi0tiny.processing import HashTokenizer, frame_resize
 
 
 def make_input(policy, b=3, seed=0, texts=None):
@@ -29,6 +29,26 @@ def policy(tiny_config):
 
 def test_implements_interface(policy):
     assert isinstance(policy, VLAPolicy)
+
+
+def test_frame_transform_gives_the_frames_the_policy_sees_online(policy, tiny_config):
+    """Stored frames through ``frame_transform`` give the policy the input a full-size render gives it, up to
+    the uint8 rounding of the stored frame (half a grey level, 1/255 in [-1, 1] units)."""
+    rng = np.random.default_rng(0)
+    full = {
+        c: rng.integers(0, 256, (3, 4 * tiny_config.image_size, 4 * tiny_config.image_size, 3), dtype=np.uint8)
+        for c in tiny_config.cameras
+    }
+    small = {c: policy.frame_transform()(v) for c, v in full.items()}
+    assert all(v.shape[1:] == (tiny_config.image_size, tiny_config.image_size, 3) for v in small.values())
+    states, text = np.zeros((3, tiny_config.state_dim), np.float32), ["pick it"] * 3
+    online = policy.prepare_arrays(full, states, text).images
+    stored = policy.prepare_arrays(small, states, text).images
+    for c in tiny_config.cameras:
+        err = (online[c] - stored[c]).abs().max().item()
+        assert 0 < err <= 1 / 255 + 1e-6  # not bit-equal (rounded to uint8), never further than the rounding
+    again = policy.frame_transform()(small[tiny_config.cameras[0]])  # idempotent on transformed frames
+    np.testing.assert_array_equal(again, small[tiny_config.cameras[0]])
 
 
 def test_prefix_shape_and_mask(policy, tiny_config):
@@ -243,7 +263,9 @@ def test_heldout_evaluation_and_best_checkpoint(tiny_config, tiny_frames, tmp_pa
     from mapvla.data.frames import FrameSet
     from mapvla.policies.pi0tiny.training import TrainConfig, fixed_draws, heldout_loss, read_log, train_policy
 
-    held = FrameSet.from_episodes(synthetic_episodes(2, seed=5), tiny_config.image_size, tiny_config.cameras)
+    held = FrameSet.from_episodes(
+        synthetic_episodes(2, seed=5), tiny_config.cameras, resize=frame_resize(tiny_config.image_size)
+    )
     cfg = TrainConfig(
         steps=12, batch_size=8, lr=2e-3, warmup_steps=1, checkpoint_every=12, eval_every=3, select="heldout"
     )

@@ -157,7 +157,7 @@ def test_heldout_selection_never_ends_above_base(policy, tiny_frames):
     lay = PromptLayout("stage", (2, 2))
     frames = shifted_frames(tiny_frames, stage=1, shift=0.8)
     held = shifted_frames(
-        FrameSet.from_episodes(synthetic_episodes(2, seed=9), policy.config.image_size, policy.config.cameras),
+        FrameSet.from_episodes(synthetic_episodes(2, seed=9), policy.config.cameras, resize=policy.frame_transform()),
         stage=1,
         shift=0.8,
     )

@@ -49,6 +49,7 @@ def _open_dataset(path: str):
 def cmd_train(a: argparse.Namespace) -> None:
     from mapvla.experiments.pipeline import training_split
     from mapvla.policies.pi0tiny.configuration import Pi0TinyConfig
+    from mapvla.policies.pi0tiny.processing import frame_resize
     from mapvla.policies.pi0tiny.training import TrainConfig, train_policy
 
     pcfg = dataclass_from_args(Pi0TinyConfig, a, "policy")
@@ -57,12 +58,12 @@ def cmd_train(a: argparse.Namespace) -> None:
     tasks = tuple(a.tasks) if a.tasks else tuple(sorted({m.task_id for m in ds.iter_meta()}))
     split = training_split(ds, tasks, a.demos_per_task, a.holdout_per_task)
     ids = list(split.train_ids)
-    frames = ds.load_frames(ids, image_size=pcfg.image_size, cameras=pcfg.cameras, progress=True)
+    frames = ds.load_frames(ids, resize=frame_resize(pcfg.image_size), cameras=pcfg.cameras, progress=True)
     heldout = None
     if tcfg.eval_every > 0:
         if not split.heldout_ids:
             raise UserError("--train.eval_every needs held-out demonstrations: give --holdout-per-task >= 1")
-        heldout = ds.load_frames(list(split.heldout_ids), image_size=pcfg.image_size, cameras=pcfg.cameras)
+        heldout = ds.load_frames(list(split.heldout_ids), resize=frame_resize(pcfg.image_size), cameras=pcfg.cameras)
     info = {
         "dataset": str(Path(a.data)),
         "episodes": len(ids),
@@ -86,9 +87,10 @@ def cmd_build_memory(a: argparse.Namespace) -> None:
     ds = _open_dataset(a.data)
     tasks = tuple(a.tasks) if a.tasks else tuple(sorted({m.task_id for m in ds.iter_meta()}))
     split = training_split(ds, tasks, a.demos_per_task, a.holdout_per_task)
-    size = policy.config.image_size
-    episodes = [ds.episode(i, images=True, image_size=size) for i in split.train_ids]
-    heldout = [ds.episode(i, images=True, image_size=size) for i in split.heldout_ids]
+    # the policy's own transform, as in training and online (not the decoder's scaling)
+    fr = policy.frame_transform()
+    episodes = [ds.episode(i, images=True, resize=fr) for i in split.train_ids]
+    heldout = [ds.episode(i, images=True, resize=fr) for i in split.heldout_ids]
     settings = {"dataset": str(a.data), "command": a.command_line, "split": split.to_dict()}
     lib = build_memory(policy, episodes, a.out, mcfg, extra_settings=settings, heldout=heldout or None)
     print(

@@ -7,7 +7,6 @@ caller passes in: the data layer has no image processing of its own), so 400 dem
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -19,14 +18,6 @@ from mapvla.shared.schema import CAMERAS
 
 #: ``(T, H, W, 3)`` uint8 -> ``(T, h, w, 3)`` uint8: the image transform of the policy that will see the frames.
 Resize = Callable[[np.ndarray], np.ndarray]
-
-
-def legacy_resize(image_size: int) -> Resize:
-    """What the ``image_size=`` keywords of the loaders mean (kept for callers that pass no ``resize``): the
-    built-in policy's square area resize to ``image_size``, the transform it applies online."""
-    from mapvla.policies.pi0tiny.processing import resize_uint8
-
-    return functools.partial(resize_uint8, size=int(image_size))
 
 
 @dataclass
@@ -93,20 +84,20 @@ class FrameSet:
     def from_episodes(
         cls,
         episodes: Sequence[Episode],
-        image_size: int | None = None,
         cameras: Sequence[str] = CAMERAS,
         *,
         resize: Resize | None = None,
     ) -> FrameSet:
-        """The frames of episodes loaded with images; each camera's frames go through ``resize`` (the policy's
-        image transform; ``None``: as stored). ``image_size=S`` (kept for existing callers) means
-        :func:`legacy_resize` ``(S)``; giving both is an error."""
+        """The frames of episodes loaded with images; each camera's frames go through ``resize`` (the image
+        transform of the policy that will see them, ``policy.frame_transform()``; ``None``: as stored)."""
         if not episodes:
             raise ValueError("FrameSet.from_episodes: no episodes")
-        if resize is not None and image_size is not None:
-            raise ValueError("FrameSet.from_episodes: pass resize= or image_size=, not both")
-        if image_size is not None:
-            resize = legacy_resize(image_size)
+        if isinstance(cameras, (str, int)) or not all(isinstance(c, str) for c in cameras):
+            # the data layer has no image size of its own: the policy's transform decides what the frames become
+            raise ValueError(
+                f"FrameSet.from_episodes: cameras must be a sequence of camera names, got {cameras!r} "
+                "(to resize, pass resize=policy.frame_transform())"
+            )
         instructions: list[str] = []
         cols: dict[str, list] = {k: [] for k in ("s", "a", "e", "f", "t", "k")}
         imgs: dict[str, list] = {c: [] for c in cameras}

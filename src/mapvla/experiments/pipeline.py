@@ -173,6 +173,7 @@ def training_split(dataset, tasks: tuple[int, ...], per_task: int | None, holdou
 
 def ensure_policy(cfg: RunConfig, dataset, out: Path, per_task: int | None = None) -> Path:
     """Train (or resume training) the base policy; returns the checkpoint folder."""
+    from mapvla.policies.pi0tiny.processing import frame_resize
     from mapvla.policies.pi0tiny.training import train_policy
 
     # with held-out selection the policy is the checkpoint of the lowest held-out loss
@@ -183,11 +184,13 @@ def ensure_policy(cfg: RunConfig, dataset, out: Path, per_task: int | None = Non
     split = training_split(dataset, cfg.tasks, per_task, cfg.holdout_per_task)
     ids = list(split.train_ids)
     log(f"loading {len(ids)} episodes at {cfg.policy.image_size}px for training")
-    frames = dataset.load_frames(ids, image_size=cfg.policy.image_size, cameras=cfg.policy.cameras, progress=True)
+    frames = dataset.load_frames(
+        ids, resize=frame_resize(cfg.policy.image_size), cameras=cfg.policy.cameras, progress=True
+    )
     heldout = None
     if cfg.train.eval_every > 0 and split.heldout_ids:
         heldout = dataset.load_frames(
-            list(split.heldout_ids), image_size=cfg.policy.image_size, cameras=cfg.policy.cameras
+            list(split.heldout_ids), resize=frame_resize(cfg.policy.image_size), cameras=cfg.policy.cameras
         )
     log(f"training the base policy on {len(frames)} frames into {out}")
     info = {
@@ -216,9 +219,10 @@ def ensure_library(cfg: RunConfig, dataset, policy_ck: Path, out: Path, per_task
             log(f"rebuilding the memory library: {e}")
     split = training_split(dataset, cfg.tasks, per_task, cfg.holdout_per_task)
     log(f"building the memory library from {len(split.train_ids)} episodes into {out}")
-    size = policy.config.image_size
-    episodes = [dataset.episode(i, images=True, image_size=size) for i in split.train_ids]
-    heldout = [dataset.episode(i, images=True, image_size=size) for i in split.heldout_ids]
+    # the policy's own transform, as in training and online (not the decoder's scaling)
+    fr = policy.frame_transform()
+    episodes = [dataset.episode(i, images=True, resize=fr) for i in split.train_ids]
+    heldout = [dataset.episode(i, images=True, resize=fr) for i in split.heldout_ids]
     build_memory(
         policy,
         episodes,

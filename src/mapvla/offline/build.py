@@ -186,9 +186,11 @@ def build_memory(
     ordered = [ep for eps in grouped.values() for ep in eps]
     tasks = segment_tasks(ordered, config)
     t_seg = time.time() - t0
-    size, cams = policy.config.image_size, policy.config.cameras  # type: ignore[attr-defined]
+    cams = policy.config.cameras  # type: ignore[attr-defined]
+    # the policy's transform of stored frames (idempotent on frames that already went through it)
+    transform = policy.frame_transform()
     if frames is None:
-        frames = FrameSet.from_episodes(ordered, size, cams)
+        frames = FrameSet.from_episodes(ordered, cams, resize=transform)
     if len(frames.episode_ids) != len(ordered) or any(
         a != b.episode_index for a, b in zip(frames.episode_ids, ordered, strict=True)
     ):
@@ -206,7 +208,7 @@ def build_memory(
     ho_frames = ho_task = ho_stage = None
     if heldout:
         ho_pos, ho_labels = label_heldout(tasks, heldout, config)
-        ho_frames = FrameSet.from_episodes(heldout, size, cams)
+        ho_frames = FrameSet.from_episodes(heldout, cams, resize=transform)
         ho_task, ho_stage = ho_pos[ho_frames.episode], np.concatenate(ho_labels)
 
     prompts, tune_log, report = {}, {}, {}

@@ -14,6 +14,9 @@ MAP-VLA never changes a policy's weights. It needs five things, which every poli
 4. ``sample_actions(prefix, inp, noise)``: an action chunk ``(B, H, action_dim)`` in raw units, integrated
    from the given noise (so two prefixes can be compared under the same noise).
 5. ``prefix_shape``, ``action_horizon``, ``action_dim`` and ``fingerprint()`` (what a memory library is tied to).
+6. ``frame_transform()``: what stored demonstration frames go through before ``prepare_arrays`` sees them
+   (``(T, H, W, 3)`` uint8 -> ``(T, h, w, 3)`` uint8), so that training and prompt-tuning frames are the frames
+   the policy sees online; ``None`` keeps the stored size (the policy's own processor resizes).
 
 Flow-matching convention (the paper's): ``A_tau = tau * A + (1 - tau) * eps``, target ``u = eps - A``;
 ``tau = 0`` is pure noise, sampling integrates from ``tau = 0`` to ``1``. (openpi writes ``t = 1 - tau``.)
@@ -23,6 +26,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, is_dataclass
 from typing import Any, NamedTuple, Protocol, runtime_checkable
 
@@ -95,6 +99,10 @@ class VLAPolicy(Protocol):
     def device(self) -> torch.device: ...
 
     def fingerprint(self) -> dict: ...
+
+    def frame_transform(self) -> Callable[[np.ndarray], np.ndarray] | None:
+        """The transform of stored ``(T, H, W, 3)`` uint8 frames into what this policy is given (item 6)."""
+        ...
 
     def prepare(self, observations: list) -> PolicyInput: ...
 

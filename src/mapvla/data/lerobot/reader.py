@@ -39,18 +39,6 @@ __all__ = ["DemoDataset", "open_dataset"]
 Resize = Callable[[np.ndarray], np.ndarray]
 
 
-def _pick_resize(resize: Resize | None, image_size, where: str) -> Resize | None:
-    """The resize to apply: the caller's, or for the ``image_size=`` keyword the built-in policy's square
-    area resize (what that keyword has always meant), or none (native size)."""
-    if resize is not None and image_size is not None:
-        raise DatasetError(f"{where}: pass resize= or image_size=, not both")
-    if image_size is not None:
-        from mapvla.data.frames import legacy_resize
-
-        return legacy_resize(image_size)
-    return resize
-
-
 class DemoDataset:
     """A LeRobot v3.0 dataset folder read as mapvla :class:`Episode` objects (see :func:`open_dataset`)."""
 
@@ -379,14 +367,13 @@ class DemoDataset:
         images: bool = True,
         out_dir: str | os.PathLike | None = None,
         progress: bool = False,
-        image_size: int | None = None,
     ):
         """All frames of ``episodes`` (default all) as a :class:`~mapvla.data.frames.FrameSet` for training.
 
         Images are decoded one episode at a time, passed through ``resize`` (the policy's image transform,
         ``(T, H, W, 3)`` uint8 -> ``(T, h, w, 3)`` uint8, so that training frames match what the policy sees
-        online; ``None``: stored size) and written straight into one preallocated uint8 array per camera.
-        ``image_size=S`` (kept for existing callers) means the built-in policy's square area resize to ``S``.
+        online: ``policy.frame_transform()``; ``None``: stored size) and written straight into one preallocated
+        uint8 array per camera.
         ``out_dir`` backs those arrays with ``.npy`` memory maps there instead of RAM.
         Memory: ``frames * cameras * h * w * 3`` bytes.
         """
@@ -398,7 +385,7 @@ class DemoDataset:
         cams = (
             [] if not images else (list(self.cameras) if cameras is None else [self._camera_name(c) for c in cameras])
         )
-        transform = _pick_resize(resize, image_size, f"{self.root}: load_frames")
+        transform = resize
         lengths = np.array([m.length for m in metas], dtype=np.int64)
         n = int(lengths.sum())
         starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)

@@ -247,6 +247,11 @@ class LeRobotPolicy(nn.Module):
             )
         return self._fingerprint
 
+    def frame_transform(self):
+        """``None``: stored frames go to LeRobot's preprocessor as they are, as rendered frames do online (it
+        resizes, with padding, to the model's resolution)."""
+        return None
+
     # ------------------------------------------------------------------ inputs
     def prepare(self, observations: list[Observation]) -> PolicyInput:
         """Batch observations (each with the mapped cameras' images) into the policy's input."""

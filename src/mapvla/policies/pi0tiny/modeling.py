@@ -26,7 +26,7 @@ from torch import nn
 
 from mapvla.policies.base import PolicyInput, PrefixEmbedding, make_fingerprint, stack_observations, tensor_hash
 from mapvla.policies.pi0tiny.configuration import Pi0TinyConfig
-from mapvla.policies.pi0tiny.processing import HashTokenizer, Normalizer, images_to_tensor
+from mapvla.policies.pi0tiny.processing import HashTokenizer, Normalizer, frame_resize, images_to_tensor
 from mapvla.shared.schema import Observation
 
 
@@ -182,6 +182,10 @@ class Pi0TinyPolicy(nn.Module):
 
     def fingerprint(self) -> dict:
         return make_fingerprint(self.name, self.prefix_shape, self.config, tensor_hash(self.state_dict()))
+
+    def frame_transform(self):
+        """Stored frames are area-resized to the input size once, as :meth:`prepare_arrays` would online."""
+        return frame_resize(self.config.image_size)
 
     # ------------------------------------------------------------------ inputs
     def prepare(self, observations: list[Observation]) -> PolicyInput:

@@ -6,8 +6,10 @@ with a stable hash, so any instruction, with words never seen in training, maps 
 
 from __future__ import annotations
 
+import functools
 import re
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -83,3 +85,9 @@ def resize_uint8(images: np.ndarray, size: int) -> np.ndarray:
         t = images_to_tensor(images[s : s + 4096], size)
         out[s : s + 4096] = ((t + 1.0) * 127.5).round().clamp(0, 255).byte().permute(0, 2, 3, 1).numpy()
     return out
+
+
+def frame_resize(size: int) -> Callable[[np.ndarray], np.ndarray]:
+    """The stored-frame transform of a pi0tiny policy of input ``size``: :func:`resize_uint8`, the area resize
+    :func:`images_to_tensor` applies online (up to uint8 rounding)."""
+    return functools.partial(resize_uint8, size=int(size))
