@@ -24,6 +24,18 @@ FORBIDDEN = {
         "mapvla.offline.build",
     ),
     "envs": ("mapvla.data", "mapvla.policies", "mapvla.offline", "mapvla.online", "mapvla.eval"),
+    # demonstrations know no policy: a policy hands the loaders its frame transform (VLAPolicy.frame_transform)
+    "data": (
+        "mapvla.policies",
+        "mapvla.offline",
+        "mapvla.online",
+        "mapvla.eval",
+        "mapvla.experiments",
+        "mapvla.serving",
+        "mapvla.envs",
+        "mapvla.experts",
+    ),
+    "policies": ("mapvla.offline", "mapvla.online", "mapvla.eval", "mapvla.experiments", "mapvla.serving"),
 }
 
 

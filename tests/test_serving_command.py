@@ -34,6 +34,7 @@ def test_defaults():
         (["--policy", POLICY, "--mode", "base", "--threads", "0"], "--threads 0"),
         (["--policy", POLICY, "--mode", "base", "--client-replan", "0"], "--client-replan 0"),
         (["--policy", POLICY, "--mode", "base", "--temperature", "0"], "--temperature 0"),
+        (["--policy", POLICY, "--mode", "base", "--device", "cuda:99"], r"--device cuda:99: torch sees \d+ CUDA"),
     ],
 )
 def test_mistakes_are_named_before_loading(argv, words):

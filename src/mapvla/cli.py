@@ -48,12 +48,14 @@ def _open_dataset(path: str):
 
 def cmd_train(a: argparse.Namespace) -> None:
     from mapvla.experiments.pipeline import training_split
+    from mapvla.policies import resolve_device
     from mapvla.policies.pi0tiny.configuration import Pi0TinyConfig
     from mapvla.policies.pi0tiny.processing import frame_resize
     from mapvla.policies.pi0tiny.training import TrainConfig, train_policy
 
     pcfg = dataclass_from_args(Pi0TinyConfig, a, "policy")
     tcfg = dataclass_from_args(TrainConfig, a, "train")
+    resolve_device(tcfg.device)  # an unusable device is refused before the frames load
     ds = _open_dataset(a.data)
     tasks = tuple(a.tasks) if a.tasks else tuple(sorted({m.task_id for m in ds.iter_meta()}))
     split = training_split(ds, tasks, a.demos_per_task, a.holdout_per_task)
@@ -80,10 +82,10 @@ def cmd_train(a: argparse.Namespace) -> None:
 def cmd_build_memory(a: argparse.Namespace) -> None:
     from mapvla.experiments.pipeline import training_split
     from mapvla.offline.build import MemoryConfig, build_memory
-    from mapvla.policies import load_policy
+    from mapvla.policies import load_policy, resolve_device
 
     mcfg = dataclass_from_args(MemoryConfig, a, "memory")
-    policy = load_policy(a.policy, device="cpu")
+    policy = load_policy(a.policy, device=resolve_device(a.device))
     ds = _open_dataset(a.data)
     tasks = tuple(a.tasks) if a.tasks else tuple(sorted({m.task_id for m in ds.iter_meta()}))
     split = training_split(ds, tasks, a.demos_per_task, a.holdout_per_task)
@@ -100,29 +102,42 @@ def cmd_build_memory(a: argparse.Namespace) -> None:
     )
 
 
+def _evaluate_variants(a: argparse.Namespace) -> list:
+    """The paired variants of ``mapvla evaluate``: every (perturbation, mode), and for the full method every
+    ensemble distance option (a non-default one is a variant of its own, ``mapvla+action_std``)."""
+    from mapvla.eval.runner import Variant
+
+    def name(mode: str, norm: str, pert: str) -> str:
+        n = mode if norm == "none" else f"{mode}+{norm}"
+        return n if pert == "none" else f"{n}@{pert}"
+
+    if a.server is not None:  # the server holds the policy, its memory and its ensemble setting
+        return [
+            Variant(name(m, "none", p), a.policy or "", m, None, p, a.temperature, server=a.server)
+            for p in a.perturbations
+            for m in a.modes
+        ]
+    if a.library is None and any(m != "base" for m in a.modes):
+        raise UserError(f"modes {[m for m in a.modes if m != 'base']} need --library (a memory library folder)")
+    return [
+        Variant(name(m, n, p), a.policy, m, None if m == "base" else a.library, p, a.temperature, normalize=n)
+        for p in a.perturbations
+        for m in a.modes
+        for n in (a.normalize if m == "mapvla" else ["none"])
+    ]
+
+
 def cmd_evaluate(a: argparse.Namespace) -> None:
-    from mapvla.eval.runner import Protocol, Variant, evaluate, summarize, variant_mean
+    from mapvla.eval.runner import Protocol, evaluate, summarize, variant_mean
+    from mapvla.policies import resolve_device
 
     proto = dataclass_from_args(Protocol, a, "protocol")
     if a.server is None and a.policy is None:
         raise UserError("--policy is required (or --server ws://HOST:PORT to evaluate a running server)")
     if a.server is not None and a.normalize != ["none"]:
         raise UserError("--normalize is the server's setting with --server (mapvla serve --normalize ...)")
-    variants = []
-    for pert in a.perturbations:
-        for m in a.modes:
-            # the ensemble's distance option only exists for the full method; each non-default one is a variant
-            # of its own ("mapvla+action_std"), paired with the others on the same episodes
-            for norm in a.normalize if m == "mapvla" else ["none"]:
-                name = m if norm == "none" else f"{m}+{norm}"
-                name = name if pert == "none" else f"{name}@{pert}"
-                if a.server is not None:  # the server holds the policy and its memory
-                    variants.append(Variant(name, a.policy or "", m, None, pert, a.temperature, server=a.server))
-                    continue
-                lib = None if m == "base" else a.library
-                variants.append(Variant(name, a.policy, m, lib, pert, a.temperature, normalize=norm))
-    if a.server is None and any(v.library is None and v.mode != "base" for v in variants):
-        raise UserError(f"modes {[m for m in a.modes if m != 'base']} need --library (a memory library folder)")
+    variants = _evaluate_variants(a)
+    device = resolve_device(a.device)
     eps = evaluate(
         variants,
         proto,
@@ -131,6 +146,7 @@ def cmd_evaluate(a: argparse.Namespace) -> None:
         backend=a.backend,
         ray_address=a.ray_address,
         retries=a.retries,
+        device=device,
     )
     from mapvla.eval.stats import wilson
 
@@ -352,6 +368,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--holdout-per-task", type=int, default=4, help="last N demos of each task held out of tuning (its eval)"
     )
+    s.add_argument("--device", default="cpu", help="torch device for the policy: cpu (default), cuda[:N], mps, auto")
     from mapvla.offline.build import MemoryConfig
 
     add_dataclass_args(s, MemoryConfig, "memory")
@@ -387,6 +404,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--retries", type=int, default=2, help="reruns of an episode whose worker died (then an error record)"
     )
     s.add_argument("--server", default=None, help="ws://HOST:PORT of a mapvla serve: evaluate through the socket")
+    s.add_argument(
+        "--device", default="cpu", help="torch device of every worker's policy: cpu (default), cuda[:N], mps, auto"
+    )
     s.add_argument("--out", required=True, help="evaluation folder (episodes.jsonl is appended to)")
     from mapvla.eval.runner import Protocol
 

@@ -359,6 +359,7 @@ class EvalJob:
     variants: tuple[Variant, ...]
     protocol: Protocol
     envs_per_worker: int = 1  # simulators kept alive per worker (about 2.4 GB each on LIBERO)
+    device: str = "cpu"  # where each worker's policy runs; not part of an episode's identity
 
     def open(self) -> EvalWorker:
         return EvalWorker(self)
@@ -446,7 +447,7 @@ class EvalWorker:
         from mapvla.policies import load_policy
 
         if v.policy not in self.policies:
-            self.policies[v.policy] = load_policy(v.policy, device="cpu")
+            self.policies[v.policy] = load_policy(v.policy, device=self.job.device)
         policy = self.policies[v.policy]
         library = None
         if v.library is not None:
@@ -508,13 +509,15 @@ def evaluate(
     ray_address: str | None = None,
     retries: int = 2,
     envs_per_worker: int = 1,
+    device: str = "cpu",
 ) -> list[dict]:
     """Run every unit not yet in ``out_dir/episodes.jsonl``; return all recorded episodes.
 
     ``workers``: parallel workers (``0`` runs in this process, as ``backend="inline"``); ``backend``:
     ``process`` (default), ``inline`` or ``ray`` (``ray_address`` None: a local Ray for the run).
     ``retries``: extra runs of an episode whose worker died before its error record is written. Everything
-    is checked first (:func:`check_evaluation`); no worker starts on a request that cannot be met."""
+    is checked first (:func:`check_evaluation`); no worker starts on a request that cannot be met. ``device``:
+    where every worker's policy runs (a torch device name; the workers of one machine share it)."""
     from mapvla.jobs import Runner
 
     out = Path(out_dir)
@@ -524,7 +527,7 @@ def evaluate(
     if envs_per_worker < 1:
         raise EvaluationError(f"envs_per_worker: {envs_per_worker}; must be >= 1")
     runner = Runner(
-        EvalJob(tuple(variants), protocol, envs_per_worker),
+        EvalJob(tuple(variants), protocol, envs_per_worker, device),
         backend=backend,
         workers=max(1, workers),
         retries=retries,

@@ -5,6 +5,28 @@ from __future__ import annotations
 from mapvla.policies.base import PolicyInput, PrefixEmbedding, VLAPolicy
 
 
+def resolve_device(name: str | None = "auto") -> str:
+    """A torch device name for a user's ``--device``: ``auto`` (or ``None``) is cuda when torch sees one, else
+    cpu; a cuda device torch does not see, or a name torch does not know, is refused in one line."""
+    import torch
+
+    from mapvla.shared.errors import InputError
+
+    if name in (None, "auto"):
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, TypeError) as e:
+        raise InputError(f"--device {name!r}: not a torch device (cpu, cuda, cuda:N, mps, auto)") from e
+    if dev.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0 or (dev.index is not None and dev.index >= count):
+            raise InputError(f"--device {name}: torch sees {count} CUDA device(s) on this machine")
+    if dev.type == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
+        raise InputError(f"--device {name}: MPS is not available on this machine")
+    return str(dev)
+
+
 def load_policy(path, device=None) -> VLAPolicy:
     """Load a policy checkpoint of any registered kind.
 
@@ -39,4 +61,4 @@ def load_policy(path, device=None) -> VLAPolicy:
     raise CheckpointError(f"{path}: unknown policy {name!r} (known: pi0tiny, and LeRobot pi0/pi05/smolvla folders)")
 
 
-__all__ = ["PolicyInput", "PrefixEmbedding", "VLAPolicy", "load_policy"]
+__all__ = ["PolicyInput", "PrefixEmbedding", "VLAPolicy", "load_policy", "resolve_device"]

@@ -68,7 +68,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         help="ensemble distance (mapvla): none (the paper) or action_std (per-dimension demo action std)",
     )
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
-    parser.add_argument("--device", default="cpu", help="torch device for the policy (default cpu)")
+    parser.add_argument(
+        "--device", default="cpu", help="torch device for the policy: cpu (default), cuda[:N], mps, auto"
+    )
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return parser
 
@@ -100,12 +102,12 @@ def build_server(args: argparse.Namespace):
     import torch
 
     from mapvla.offline.library import MemoryLibrary
-    from mapvla.policies import load_policy
+    from mapvla.policies import load_policy, resolve_device
     from mapvla.serving.server import PolicyServer, ServerConfig
 
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    policy = load_policy(args.policy, device=args.device)
+    policy = load_policy(args.policy, device=resolve_device(args.device))
     if hasattr(policy, "eval"):
         policy.eval()
     library = MemoryLibrary.load(args.library, fingerprint=policy.fingerprint()) if args.library else None

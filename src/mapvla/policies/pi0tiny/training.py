@@ -91,9 +91,9 @@ class TrainConfig:
 
 
 def pick_device(name: str = "auto") -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+    from mapvla.policies import resolve_device
+
+    return torch.device(resolve_device(name))
 
 
 def lr_at(step: int, cfg: TrainConfig) -> float:

@@ -1,0 +1,95 @@
+"""The command line: the variants ``mapvla evaluate`` pairs, and ``--device`` checked before any work."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from mapvla.cli import _evaluate_variants, build_parser, main
+from mapvla.eval.runner import EvalJob, Protocol, Variant
+from mapvla.policies import resolve_device
+from mapvla.shared.errors import InputError, UserError
+
+ROOT = Path(__file__).resolve().parents[1]
+POLICY = str(ROOT / "artifacts" / "pi0tiny-libero10" / "checkpoint")
+LIBRARY = str(ROOT / "artifacts" / "memory-libero10")
+
+
+def evaluate_args(*argv):
+    return build_parser().parse_args(["evaluate", "--out", "unused", *argv])
+
+
+def test_variants_pair_every_mode_option_and_perturbation():
+    a = evaluate_args(
+        "--policy", POLICY, "--library", LIBRARY, "--modes", "base", "stage", "mapvla",
+        "--normalize", "none", "action_std", "--perturbations", "none", "smudge",
+    )  # fmt: skip
+    vs = _evaluate_variants(a)
+    names = [v.name for v in vs]
+    assert names == [
+        "base", "stage", "mapvla", "mapvla+action_std",
+        "base@smudge", "stage@smudge", "mapvla@smudge", "mapvla+action_std@smudge",
+    ]  # fmt: skip
+    by = {v.name: v for v in vs}
+    assert by["base"].library is None and by["stage"].library == LIBRARY
+    assert by["mapvla+action_std@smudge"].normalize == "action_std" and by["stage@smudge"].normalize == "none"
+    assert by["mapvla@smudge"].perturbation == "smudge" and all(v.server is None for v in vs)
+
+
+def test_server_variants_hold_no_policy_or_library():
+    a = evaluate_args("--server", "ws://127.0.0.1:9", "--modes", "base", "mapvla")
+    vs = _evaluate_variants(a)
+    assert [(v.name, v.server, v.library, v.policy) for v in vs] == [
+        ("base", "ws://127.0.0.1:9", None, ""),
+        ("mapvla", "ws://127.0.0.1:9", None, ""),
+    ]
+
+
+def test_memory_modes_without_a_library_are_refused():
+    with pytest.raises(UserError, match=r"modes \['task', 'mapvla'\] need --library"):
+        _evaluate_variants(evaluate_args("--policy", POLICY, "--modes", "base", "task", "mapvla"))
+
+
+def test_resolve_device():
+    assert resolve_device("cpu") == "cpu"
+    assert resolve_device("auto") == ("cuda" if torch.cuda.is_available() else "cpu")
+    with pytest.raises(InputError, match=r"--device 'potato': not a torch device"):
+        resolve_device("potato")
+    with pytest.raises(InputError, match=r"--device cuda:99: torch sees \d+ CUDA device\(s\)"):
+        resolve_device("cuda:99")
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["evaluate", "--policy", POLICY, "--modes", "base", "--protocol.tasks", "5", "--protocol.trials", "1"],
+        ["build-memory", "--policy", POLICY, "--data", "nowhere"],
+        ["train", "--data", "nowhere", "--train.device"],
+    ],
+)
+def test_a_bad_device_is_one_line_before_any_work(argv, tmp_path, capsys):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as e:
+        device = ["cuda:99"] if argv[-1] == "--train.device" else ["--device", "cuda:99"]
+        main([*argv, *device, "--out", str(out)])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"mapvla {argv[0]}: error: --device cuda:99: torch sees") and "\n" not in err
+    assert not out.exists()  # nothing written
+
+
+def test_evaluation_workers_load_the_policy_on_the_chosen_device(monkeypatch):
+    seen = []
+
+    def fake_load(path, device=None):
+        seen.append((path, device))
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr("mapvla.policies.load_policy", fake_load)
+    job = EvalJob((Variant("base", POLICY, "base"),), Protocol(tasks=(5,), trials=1, seeds=(7,)), device="meta")
+    with pytest.raises(RuntimeError, match="stop here"):
+        job.open()._agent(job.variants[0])
+    assert seen == [(POLICY, "meta")]
+    assert EvalJob(job.variants, job.protocol).device == "cpu"  # the default, as before
