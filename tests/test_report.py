@@ -41,12 +41,45 @@ def test_one_seed_report_has_intervals_and_a_paired_difference_but_no_spread(tmp
     assert main["ci_low"] > 0 and main["mcnemar_p"] == pytest.approx(2 / 2**6)
     assert "+30.0 pts" in md
     ab = data["paired_ablation"]
-    assert set(ab) == {"universal vs base", "task vs base", "stage vs base", "mapvla vs base"}
+    # each variant against the base, and each step of the ladder against the one below it
+    assert set(ab) == {"universal vs base", "task vs base", "stage vs base", "mapvla vs base"} | {
+        "task vs universal", "stage vs task", "mapvla vs stage"
+    }  # fmt: skip
     assert ab["universal vs base"]["difference"] == 0 and ab["universal vs base"]["mcnemar_p"] == 1.0
+    assert ab["task vs universal"]["difference"] == pytest.approx(0.1) and ab["stage vs task"]["difference"] == 0
+    assert ab["mapvla vs stage"]["difference"] == pytest.approx(0.2)
     saved = json.loads((tmp_path / "report" / "experiment.json").read_text())
     assert saved["sections"]["main"]["variants"]["base"]["tasks"]["0"]["wilson_95"][0] == pytest.approx(
         0.2366, abs=1e-3
     )
+
+
+def test_ablation_on_a_slice_compares_every_variant_on_the_same_episodes(tmp_path):
+    """Base and MAP-VLA on init states 0-9, universal / task / stage on 0-4 only: the ablation section is over
+    the 0-4 slice for every variant (the main section over all of 0-9), and each protocol line says which."""
+    eps = [e for e in _episodes() if e["variant"] in ("base", "mapvla") or e["trial"] < 5]
+    _write(tmp_path / "main", eps)
+    (tmp_path / "main" / "protocol.json").write_text(  # the last request only: init states 0-4
+        json.dumps({"protocol": {"suite": "libero_10", "tasks": [0, 1], "trials": 5, "seeds": [7], "first_trial": 0}})
+    )
+    data = write_report(tmp_path / "report", {"main": tmp_path / "main"}, "pytest")
+    md = (tmp_path / "report" / "report.md").read_text()
+    main, ablation = md.split("## 2. Ablation")[0], md.split("## 2. Ablation")[1].split("## ")[0]
+    assert "10 trials per task and seed (init states 0..9)" in main
+    assert "5 trials per task and seed (init states 0..4)" in ablation and "init states 0..9" not in ablation
+    assert data["paired_main"]["mapvla vs base"]["pairs"] == 20
+    ab = data["paired_ablation"]
+    assert {c["pairs"] for c in ab.values()} == {10}  # 2 tasks x init states 0-4
+    # base wins trials 0-4, MAP-VLA too: on that slice they are equal, whatever the main run says
+    assert ab["mapvla vs base"]["difference"] == 0 and "100.0% (10/10)" in ablation
+
+
+def test_no_ablation_variant_says_so_instead_of_repeating_the_main_table(tmp_path):
+    _write(tmp_path / "main", [e for e in _episodes() if e["variant"] in ("base", "mapvla")])
+    data = write_report(tmp_path / "report", {"main": tmp_path / "main"}, "pytest")
+    ablation = (tmp_path / "report" / "report.md").read_text().split("## 2. Ablation")[1].split("## ")[0]
+    assert "No universal, task or stage prompt episodes" in ablation and "|" not in ablation
+    assert "paired_ablation" not in data and not (tmp_path / "report" / "ablation.png").exists()
 
 
 def test_several_seeds_show_the_spread_across_seeds(tmp_path):

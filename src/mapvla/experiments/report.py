@@ -53,18 +53,45 @@ def pct(x: float) -> str:
     return "n/a" if x is None or not np.isfinite(x) else f"{100 * x:.1f}%"
 
 
-def _protocol_line(sec: Section) -> str:
+def _coverage(episodes: list[dict]) -> tuple[list[int], list[int], list[int]]:
+    """Tasks, init states and seeds that ``episodes`` cover."""
+    return tuple(sorted({int(e[k]) for e in episodes}) for k in ("task", "trial", "seed"))  # type: ignore[return-value]
+
+
+def _protocol_line(sec: Section, variants: list[str] | None = None) -> str:
+    """The protocol of the section's episodes (of ``variants``, default all): tasks, init states and seeds
+    as the episodes cover them (a folder extended by several requests keeps only the last one in
+    ``protocol.json``), the rest from the folder's protocol."""
     p = sec.protocol.get("protocol", {})
-    if not p:
+    eps = [e for e in sec.episodes if variants is None or e["variant"] in variants]
+    if not p or not eps:
         return ""
     from mapvla.eval.runner import Protocol
 
     fields = {k: tuple(v) if isinstance(v, list) else v for k, v in p.items() if k in Protocol.__dataclass_fields__}
+    tasks, trials, seeds = _coverage(eps)
+    contiguous = trials == list(range(trials[0], trials[-1] + 1))
+    fields.update(tasks=tuple(tasks), seeds=tuple(seeds), trials=len(trials), first_trial=trials[0])
+    fields["init_states"] = () if contiguous else tuple(trials)
     return (
         f"*Protocol: {Protocol(**fields).describe()}. "
         "Brackets: 95% Wilson interval over the episodes; ± (only with several seeds): standard deviation "
         "across seeds of the per-seed success rate.*"
     )
+
+
+def common_units(sec: Section, variants: list[str]) -> Section:
+    """The section restricted to the (task, init state, seed) that every one of ``variants`` ran (and to those
+    variants), so that their success rates are over the same episodes."""
+    have = [v for v in variants if v in sec.cells]
+    keys = None
+    for v in have:
+        k = {(e["task"], e["trial"], e["seed"]) for e in sec.episodes if e["variant"] == v}
+        keys = k if keys is None else keys & k
+    eps = [e for e in sec.episodes if e["variant"] in have and (e["task"], e["trial"], e["seed"]) in (keys or set())]
+    from mapvla.eval.runner import summarize
+
+    return Section(sec.name, sec.protocol, summarize(eps), eps)
 
 
 def _n_seeds(cells: dict[int, Cell]) -> int:
@@ -534,15 +561,36 @@ def write_report(
         plot_tasks(sec, ["base", "mapvla"], out / "main_per_task.png", ABLATION_LABELS, "success per task")
         md += ["![per task](main_per_task.png)", ""]
         md = blocks.setdefault(2, [])
-        md += ["## 2. Ablation", "", _protocol_line(sec), ""]
-        md += [summary_table(sec, list(ABLATION), ABLATION_LABELS), ""]
-        ab_md, ab = paired_rows(sec, [("base", v) for v in ABLATION[1:]], ABLATION_LABELS)
-        if ab_md:
-            md += [ab_md, ""]
-        data["paired_ablation"] = ab
-        md += [task_table(sec, list(ABLATION), ABLATION_LABELS), ""]
-        plot_summary(sec, list(ABLATION), out / "ablation.png", ABLATION_LABELS, "ablation")
-        md += ["![ablation](ablation.png)", ""]
+        md += ["## 2. Ablation", ""]
+        if any(v in sec.cells for v in ABLATION[1:4]):
+            # every variant over the same episodes: the ablation usually runs on a slice of the main run's pairs
+            ab_sec = common_units(sec, list(ABLATION))
+            present = [v for v in ABLATION if v in ab_sec.cells]
+            md += [_protocol_line(ab_sec), ""]
+            if len(ab_sec.episodes) < len(sec.episodes):
+                md += [
+                    "*On the (task, init state, seed) that every variant below ran; the base and MAP-VLA rows are "
+                    "the main run's episodes on those pairs.*",
+                    "",
+                ]
+            md += [summary_table(ab_sec, present, ABLATION_LABELS), ""]
+            # against the base, and each step of the ladder against the one below it
+            steps = [("base", v) for v in present[1:]] + [
+                (a, b) for a, b in zip(present[1:], present[2:], strict=False)
+            ]
+            ab_md, ab = paired_rows(ab_sec, steps, ABLATION_LABELS)
+            if ab_md:
+                md += [ab_md, ""]
+            data["paired_ablation"] = ab
+            md += [task_table(ab_sec, present, ABLATION_LABELS), ""]
+            plot_summary(ab_sec, present, out / "ablation.png", ABLATION_LABELS, "ablation")
+            md += ["![ablation](ablation.png)", ""]
+        else:
+            md += [
+                "No universal, task or stage prompt episodes in this folder (`mapvla evaluate --modes universal "
+                "task stage` on the same protocol adds them).",
+                "",
+            ]
         md = blocks.setdefault(6, [])
         md += ["## 6. Partial and complete success (two-part tasks)", "", _protocol_line(sec), ""]
         md += [
