@@ -172,3 +172,17 @@ def test_ensemble_option_variants_are_paired_with_base_and_mapvla(tmp_path):
     assert opt["mapvla+action_std vs base"]["difference"] == pytest.approx(0.4)  # 9/10 vs 5/10 per task
     assert opt["mapvla+action_std vs mapvla"]["difference"] == pytest.approx(0.1)  # 9/10 vs 8/10
     assert "Other ensemble settings" in (tmp_path / "report" / "report.md").read_text()
+
+
+def test_perturbation_table_says_which_cameras_each_perturbation_changes(tmp_path):
+    eps = [
+        dict(e, variant=f"{e['variant']}@{p}")
+        for e in _episodes()
+        if e["variant"] in ("base", "mapvla")
+        for p in ("smudge", "cold")
+    ]
+    _write(tmp_path / "pert", eps)
+    write_report(tmp_path / "report", {"perturbations": tmp_path / "pert"}, "pytest")
+    section = (tmp_path / "report" / "report.md").read_text().split("## 3. Visual perturbations")[1]
+    assert "smudge: the agentview camera's pixels; cold: the scene (every camera sees it)." in section
+    assert "lens faults, on the third-person camera only by default" in section

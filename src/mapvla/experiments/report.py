@@ -80,6 +80,28 @@ def _protocol_line(sec: Section, variants: list[str] | None = None) -> str:
     )
 
 
+def perturbation_cameras_note(names: list[str]) -> str:
+    """Which cameras each perturbation changes, read from the perturbations themselves."""
+    from mapvla.envs.perturbations import get_perturbation
+
+    parts = []
+    for name in names:
+        pert = get_perturbation(name)
+        if getattr(pert, "mode", "pixels") != "pixels" or not hasattr(pert, "cameras"):
+            parts.append(f"{name}: the scene (every camera sees it)")
+        else:
+            parts.append(f"{name}: the {' and '.join(pert.cameras)} camera's pixels")
+    lens = [n for n in names if n in ("smudge", "defocus")]
+    why = (
+        f" {' and '.join(lens)} are lens faults, on the third-person camera only by default (a dirty or "
+        "out-of-focus lens is one camera's fault; the wrist view stays clean, as on a robot whose other camera "
+        "is fine)."
+        if lens
+        else ""
+    )
+    return f"*What each perturbation changes: {'; '.join(parts)}.{why}*" if parts else ""
+
+
 def common_units(sec: Section, variants: list[str]) -> Section:
     """The section restricted to the (task, init state, seed) that every one of ``variants`` ran (and to those
     variants), so that their success rates are over the same episodes."""
@@ -688,6 +710,7 @@ def write_report(
             rel = f"{(mm - bm) / bm * 100:+.1f}%" if bm > 0 else "n/a (base 0%)"
             rows.append(f"| {p} | {_rate(bsucc, bn)} | {_rate(msucc, mn)} | {100 * (mm - bm):+.1f} | {rel} |")
         md += ["\n".join(rows), ""]
+        md += [perturbation_cameras_note([p for p in PERTURBATIONS if f"base@{p}" in sec.cells]), ""]
         pp_md, pp = paired_rows(sec, [(f"base@{p}", f"mapvla@{p}") for p in PERTURBATIONS])
         if pp_md:
             md += [pp_md, ""]
