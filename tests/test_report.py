@@ -186,3 +186,23 @@ def test_perturbation_table_says_which_cameras_each_perturbation_changes(tmp_pat
     section = (tmp_path / "report" / "report.md").read_text().split("## 3. Visual perturbations")[1]
     assert "smudge: the agentview camera's pixels; cold: the scene (every camera sees it)." in section
     assert "lens faults, on the third-person camera only by default" in section
+
+
+def test_main_result_by_block_of_init_states(tmp_path):
+    """Two blocks of init states: MAP-VLA gains 3 pairs per task in block 0-9 and loses 1 in block 10-19."""
+    eps = _episodes()
+    for e in _episodes():
+        if e["variant"] in ("base", "mapvla"):
+            wins = 5 if e["variant"] == "base" else 4
+            eps.append(dict(e, trial=e["trial"] + 10, success=e["trial"] < wins))
+    _write(tmp_path / "main", eps)
+    data = write_report(tmp_path / "report", {"main": tmp_path / "main"}, "pytest")
+    by = data["paired_main_by_block"]
+    assert set(by) == {"0-9", "10-19"} and by["0-9"]["pairs"] == by["10-19"]["pairs"] == 20
+    assert by["0-9"]["difference"] == pytest.approx(0.3) and by["10-19"]["difference"] == pytest.approx(-0.1)
+    assert data["paired_main"]["mapvla vs base"]["pairs"] == 40
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert "| 10-19 | 20 | 50.0% | 40.0% | -10.0 pts |" in md
+    # one block: no block table
+    _write(tmp_path / "one", _episodes())
+    assert "paired_main_by_block" not in write_report(tmp_path / "r1", {"main": tmp_path / "one"}, "pytest")

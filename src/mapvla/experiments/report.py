@@ -80,6 +80,35 @@ def _protocol_line(sec: Section, variants: list[str] | None = None) -> str:
     )
 
 
+def block_rows(sec: Section, base: str, var: str, labels: dict[str, str], size: int = 10) -> tuple[str, dict]:
+    """The paired comparison on each block of ``size`` consecutive init states (0-9, 10-19, ...): whether
+    the difference holds across the slices a folder was extended by. Empty with fewer than two blocks."""
+    from mapvla.eval.stats import compare_variants
+
+    trials = sorted({int(e["trial"]) for e in sec.episodes if e["variant"] in (base, var)})
+    starts = sorted({t // size * size for t in trials})
+    if len(starts) < 2:
+        return "", {}
+    rows = [
+        f"By block of {size} init states ({labels.get(var, var)} vs {labels.get(base, base)}, same pairs as above):",
+        "",
+        "| init states | pairs | baseline | variant | difference | 95% CI | better / worse | McNemar p |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    out = {}
+    for s0 in starts:
+        c = compare_variants([e for e in sec.episodes if s0 <= int(e["trial"]) < s0 + size], base, var)
+        if c is None:
+            continue
+        out[f"{s0}-{s0 + size - 1}"] = c.to_dict()
+        rows.append(
+            f"| {s0}-{s0 + size - 1} | {c.pairs} | {pct(c.baseline_success)} | {pct(c.variant_success)} | "
+            f"{100 * c.difference:+.1f} pts | [{100 * c.ci_low:+.1f}, {100 * c.ci_high:+.1f}] | "
+            f"{c.improved} / {c.worsened} | {c.mcnemar_p:.3g} |"
+        )
+    return "\n".join(rows), out
+
+
 def perturbation_cameras_note(names: list[str]) -> str:
     """Which cameras each perturbation changes, read from the perturbations themselves."""
     from mapvla.envs.perturbations import get_perturbation
@@ -568,6 +597,10 @@ def write_report(
         if paired_md:
             md += [paired_md, ""]
         data["paired_main"] = paired
+        blocks_md, by_block = block_rows(sec, "base", "mapvla", ABLATION_LABELS)
+        if blocks_md:
+            md += [blocks_md, ""]
+            data["paired_main_by_block"] = by_block
         # variants of the full method with another ensemble setting (``mapvla+action_std``), run into the same
         # folder: paired with the base and with the paper's MAP-VLA on the same episodes
         options = sorted(v for v in sec.cells if v.startswith("mapvla+") and "@" not in v)
