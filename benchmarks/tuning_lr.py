@@ -50,7 +50,14 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--eval-every", type=int, default=50)
     ap.add_argument("--eval-frames", type=int, default=64, help="held-out frames per prompt, at most")
-    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument(
+        "--batch",
+        type=int,
+        nargs="+",
+        default=[32],
+        help="batch sizes; each after the first runs for the same number of frames as the first "
+        "(steps and eval interval scaled by first / batch)",
+    )
     ap.add_argument("--flow-samples", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
@@ -92,64 +99,72 @@ def main(argv=None) -> int:
     )
 
     runs = []
-    for lr in a.lrs:
-        for bound in a.bounds:
-            cfg = TuneConfig(
-                steps=a.steps,
-                batch_size=a.batch,
-                lr=lr,
-                warmup_steps=min(100, a.steps // 10),
-                seed=a.seed,
-                flow_samples=a.flow_samples,
-                eval_every=a.eval_every,
-                eval_frames=a.eval_frames,
-                prompt_bound=bound,
-                log_every=max(1, a.eval_every),
-            )
-            t1 = time.time()
-            res = tune_prompts(
-                policy,
-                frames,
-                lay.index(f_task, f_stage),
-                lay.num_prompts,
-                cfg,
-                progress=False,
-                cache=cache,
-                groups=groups,
-                heldout=hframes,
-                heldout_index=lay.index(h_task, h_stage),
-                heldout_cache=hcache,
-            )
-            curve = [{"step": e["step"], "heldout_loss": e["loss"], "base_loss": e["base_loss"]} for e in res.eval_log]
-            train_curve = [r for r in res.log if "base_loss" in r]
-            runs.append(
-                {
-                    "lr": lr,
-                    "prompt_bound": bound,
-                    "seconds": round(time.time() - t1, 1),
-                    "heldout": curve,
-                    "train": train_curve,
-                    "norms": res.norms,
-                }
-            )
+    combos = []
+    for batch in a.batch:
+        # the same number of tuning frames for every batch size: a batch that covers every prompt (the stage
+        # granularity has ~150) takes proportionally fewer steps
+        scale = a.batch[0] / batch
+        steps, every = max(1, round(a.steps * scale)), max(1, round(a.eval_every * scale))
+        combos += [(batch, steps, every, lr, bound) for lr in a.lrs for bound in a.bounds]
+    for batch, steps, every, lr, bound in combos:
+        cfg = TuneConfig(
+            steps=steps,
+            batch_size=batch,
+            lr=lr,
+            warmup_steps=min(100, steps // 10),
+            seed=a.seed,
+            flow_samples=a.flow_samples,
+            eval_every=every,
+            eval_frames=a.eval_frames,
+            prompt_bound=bound,
+            log_every=max(1, every),
+        )
+        t1 = time.time()
+        res = tune_prompts(
+            policy,
+            frames,
+            lay.index(f_task, f_stage),
+            lay.num_prompts,
+            cfg,
+            progress=False,
+            cache=cache,
+            groups=groups,
+            heldout=hframes,
+            heldout_index=lay.index(h_task, h_stage),
+            heldout_cache=hcache,
+        )
+        curve = [{"step": e["step"], "heldout_loss": e["loss"], "base_loss": e["base_loss"]} for e in res.eval_log]
+        train_curve = [r for r in res.log if "base_loss" in r]
+        runs.append(
+            {
+                "lr": lr,
+                "batch": batch,
+                "steps": steps,
+                "prompt_bound": bound,
+                "seconds": round(time.time() - t1, 1),
+                "heldout": curve,
+                "train": train_curve,
+                "norms": res.norms,
+            }
+        )
     best = min(
         ((r, e) for r in runs for e in r["heldout"]),
         key=lambda re: re[1]["heldout_loss"],
     )
-    steps = [e["step"] for e in runs[0]["heldout"]]
-    head = f"{'lr':>8} {'bound':>6} | " + " ".join(f"{s:>8d}" for s in steps) + " | train@end"
-    print("held-out loss, relative change vs the base on the same draws (%)")
+    frames_seen = [e["step"] * runs[0]["batch"] for e in runs[0]["heldout"]]
+    head = f"{'batch':>6} {'lr':>8} {'bound':>6} | " + " ".join(f"{f:>8d}" for f in frames_seen) + " | train@end"
+    print("held-out loss, relative change vs the base on the same draws (%), by tuning frames seen")
     print(head)
     print("-" * len(head))
     for r in runs:
         cells = " ".join(f"{100 * (e['heldout_loss'] / e['base_loss'] - 1):+8.2f}" for e in r["heldout"])
         tr = r["train"][-1] if r["train"] else None
         tr_s = f"{100 * (tr['loss'] / tr['base_loss'] - 1):+.2f}" if tr else "n/a"
-        print(f"{r['lr']:8.0e} {r['prompt_bound']:6.2f} | {cells} | {tr_s}")
+        print(f"{r['batch']:6d} {r['lr']:8.0e} {r['prompt_bound']:6.2f} | {cells} | {tr_s} ({r['seconds']:.0f} s)")
     r, e = best
     rel = e["heldout_loss"] / e["base_loss"] - 1
     print(
-        f"lowest held-out loss: lr {r['lr']:g}, bound {r['prompt_bound']:g}, step {e['step']} "
+        f"lowest held-out loss: batch {r['batch']}, lr {r['lr']:g}, bound {r['prompt_bound']:g}, step {e['step']} "
         f"({e['heldout_loss']:.4f} vs base {e['base_loss']:.4f}, {100 * rel:+.2f}%; step 0 is the base itself)"
     )
     out = {
@@ -164,6 +179,7 @@ def main(argv=None) -> int:
         "frames": {"tune": len(frames), "heldout": len(hframes)},
         "runs": runs,
         "choice": {
+            "batch": r["batch"],
             "lr": r["lr"],
             "prompt_bound": r["prompt_bound"],
             "step": e["step"],
