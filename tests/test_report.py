@@ -159,7 +159,14 @@ def test_tuning_report_table(tmp_path):
     write_report(tmp_path / "r", {}, "pytest", extra={"tuning_report": rep})
     md = (tmp_path / "r" / "report.md").read_text()
     assert "measured on held-out demonstrations" in md
-    assert "| stage | 3 | 0.4000 | 0.3000 | -25.0% | 1/2 | 0.03, 0.26 |" in md
+    assert "| stage | 3 | 0.4000 | 0.3000 | -25.0% | 1/2 | – | 0.03, 0.26 |" in md
+    # with the cross-fitted estimate and held-out step selection: its column, and the note on the bias
+    rep["tune"] = {"select": "heldout"}
+    rep["granularities"]["stage"]["crossfit"] = {"rel_change": 0.02, "below_base": 1, "prompts": 2}
+    write_report(tmp_path / "r2", {}, "pytest", extra={"tuning_report": rep})
+    md = (tmp_path / "r2" / "report.md").read_text()
+    assert "| stage | 3 | 0.4000 | 0.3000 | -25.0% | 1/2 | +2.0% (1/2 below) | 0.03, 0.26 |" in md
+    assert "measured where it was chosen and leans optimistic" in md and "both ways" in md
 
 
 def test_ensemble_option_variants_are_paired_with_base_and_mapvla(tmp_path):

@@ -150,14 +150,15 @@ def test_balanced_batches_draw_groups_uniformly():
     assert abs(np.mean(groups[idx] == 0) - 0.9) < 0.03
 
 
-def test_heldout_selection_never_ends_above_base(policy, tiny_frames):
+def test_heldout_selection_never_ends_above_base(policy, tiny_frames, tmp_path):
     """With select='heldout' every prompt is taken at its lowest held-out loss (step 0 = the base)."""
     from conftest import synthetic_episodes
 
     lay = PromptLayout("stage", (2, 2))
     frames = shifted_frames(tiny_frames, stage=1, shift=0.8)
     held = shifted_frames(
-        FrameSet.from_episodes(synthetic_episodes(2, seed=9), policy.config.cameras, resize=policy.frame_transform()),
+        # two held-out demos per task: the two folds of the cross-fitted estimate
+        FrameSet.from_episodes(synthetic_episodes(4, seed=9), policy.config.cameras, resize=policy.frame_transform()),
         stage=1,
         shift=0.8,
     )
@@ -183,6 +184,30 @@ def test_heldout_selection_never_ends_above_base(policy, tiny_frames):
     # the shifted stage is learnt: its prompts clearly beat the base on held-out frames
     shifted = [r for r in res.report if r["prompt"] in (1, 3) and r["eval_frames"]]
     assert shifted and all(r["rel_change"] < -0.1 for r in shifted), shifted
+    # ... also when each prompt's step is chosen on one held-out demo and measured on the other
+    assert all(r["crossfit_frames"] > 0 and r["crossfit_loss"] < 0.9 * r["crossfit_base_loss"] for r in shifted)
+    # a run interrupted at its first checkpoint (step 20) and resumed keeps the per-frame history: the same
+    # cross-fitted figures as the uninterrupted run
+    from mapvla.offline import tuning
+
+    real = tuning._save
+
+    def boom(*a, **k):
+        real(*a, **k)
+        raise KeyboardInterrupt
+
+    ck = TuneConfig(**{**cfg.__dict__, "checkpoint_every": 20})
+    args = (policy, frames, lay.index(frames.task, frames.stages), lay.num_prompts, ck)
+    kw = dict(progress=False, heldout=held, heldout_index=lay.index(held.task, held.stages), out_dir=tmp_path)
+    straight = tune_prompts(*args, **{**kw, "out_dir": None})
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(tuning, "_save", boom)
+        with pytest.raises(KeyboardInterrupt):
+            tune_prompts(*args, **kw)
+    resumed = tune_prompts(*args, **kw)
+    assert any(r.get("crossfit_frames") for r in straight.report)
+    for a, b in zip(resumed.report, straight.report, strict=True):
+        assert a.get("crossfit_loss") == pytest.approx(b.get("crossfit_loss"), rel=1e-4)
     with pytest.raises(ValueError, match="needs held-out frames"):
         tune_prompts(policy, frames, lay.index(frames.task, frames.stages), lay.num_prompts, cfg, progress=False)
 
@@ -218,13 +243,14 @@ def test_build_writes_tuning_report_with_heldout(policy, tmp_path):
     from mapvla.offline.build import MemoryConfig, build_memory, granularity_seed
 
     eps = synthetic_episodes(n_episodes=4)
-    held = synthetic_episodes(n_episodes=2, seed=3)
+    held = synthetic_episodes(n_episodes=4, seed=3)
     for i, ep in enumerate(held):
         ep.episode_index = 100 + i
-    cfg = MemoryConfig(epsilon=0.05, window=4, tune=TuneConfig(steps=6, batch_size=8, warmup_steps=1, eval_every=3))
+    tune = TuneConfig(steps=6, batch_size=8, warmup_steps=1, eval_every=3, select="heldout")
+    cfg = MemoryConfig(epsilon=0.05, window=4, tune=tune)
     build_memory(policy, eps, tmp_path, cfg, progress=False, heldout=held)
     rep = json.loads((tmp_path / "tuning_report.json").read_text())
-    assert rep["eval_on"] == "heldout" and rep["heldout_episodes"] == [100, 101]
+    assert rep["eval_on"] == "heldout" and rep["heldout_episodes"] == [100, 101, 102, 103]
     assert set(rep["granularities"]) == {"stage", "task", "universal"}
     stage = rep["granularities"]["stage"]
     assert [(p["task"], p["stage"]) for p in stage["prompts"]][:1] == [(stage["prompts"][0]["task"], 0)]
@@ -233,6 +259,11 @@ def test_build_writes_tuning_report_with_heldout(policy, tmp_path):
         if p["eval_frames"]:
             assert p["rel_change"] == pytest.approx(p["prompted_loss"] / p["base_loss"] - 1)
     assert sum(p["frames"] for p in stage["prompts"]) == sum(len(e) for e in eps)
+    cf = stage["crossfit"]  # frame-weighted over the prompts with frames in both held-out folds
+    rows = [p for p in stage["prompts"] if p.get("crossfit_frames")]
+    assert cf["prompts"] == len(rows) > 0 and cf["below_base"] <= len(rows)
+    w = np.array([p["crossfit_frames"] for p in rows], dtype=float)
+    assert cf["prompted_loss"] == pytest.approx(np.dot(w, [p["crossfit_loss"] for p in rows]) / w.sum())
     log = json.loads((tmp_path / "tuning_log.json").read_text())
     seeds = [log[g]["seed"] for g in ("universal", "task", "stage")]
     assert seeds == [granularity_seed(0, g) for g in ("universal", "task", "stage")] and len(set(seeds)) == 3

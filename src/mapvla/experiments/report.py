@@ -536,9 +536,10 @@ def tuning_report_markdown(rep: dict) -> str:
         f"Prompt tuning, measured on {where} with fixed noise and flow time (`tuning_report.json`):",
         "",
         "| Granularity | prompts | base loss | prompted loss | change | prompts below base | "
-        "prompt / token norm (image, language) |",
-        "|---|---|---|---|---|---|---|",
+        "change, step chosen on the other fold | prompt / token norm (image, language) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
+    any_cf = False
     for g in ("universal", "task", "stage"):
         r = rep.get("granularities", {}).get(g)
         if not r:
@@ -554,12 +555,32 @@ def tuning_report_markdown(rep: dict) -> str:
             for k in ("image", "language")
         )
         change = m.get("rel_change")
+        cf = r.get("crossfit") or {}
+        any_cf = any_cf or bool(cf)
+        cf_cell = (
+            f"{100 * cf['rel_change']:+.1f}% ({cf['below_base']}/{cf['prompts']} below) | "
+            if cf.get("rel_change") is not None
+            else "– | "
+        )
         lines.append(
             f"| {g} | {len(r.get('prompts', []))} | "
             + (f"{m['base_loss']:.4f} | {m['prompted_loss']:.4f} | " if m else "– | – | ")
             + (f"{100 * change:+.1f}% | " if change is not None else "– | ")
-            + f"{below}/{len(rows)} | {ratio} |"
+            + f"{below}/{len(rows)} | {cf_cell}{ratio} |"
         )
+    sel = (rep.get("tune") or {}).get("select")
+    if sel == "heldout":
+        lines += [
+            "",
+            "*Each prompt's step is chosen by its lowest loss on these frames (step 0 is the base), so "
+            '"change" is measured where it was chosen and leans optimistic. '
+            + (
+                '"Step chosen on the other fold": the step chosen on one held-out demonstration per task and '
+                "the loss measured on the other, both ways: the estimate the choice does not bias.*"
+                if any_cf
+                else "This library predates the cross-fitted estimate (rebuild it to get one).*"
+            ),
+        ]
     return "\n".join(lines)
 
 

@@ -290,10 +290,26 @@ def granularity_report(res, names: list[dict]) -> dict:
         b = float(np.dot(w, [r["base_loss"] for r in ok]) / w.sum())
         p = float(np.dot(w, [r["prompted_loss"] for r in ok]) / w.sum())
         mean = {"base_loss": b, "prompted_loss": p, "rel_change": p / b - 1.0 if b else None}
+    # the same with each prompt's step chosen on one held-out fold and measured on the other (unbiased by
+    # the choice): prompts with frames in both folds
+    cf = [r for r in rows if r.get("crossfit_frames")]
+    crossfit = None
+    if cf:
+        w = np.array([r["crossfit_frames"] for r in cf], dtype=np.float64)
+        b = float(np.dot(w, [r["crossfit_base_loss"] for r in cf]) / w.sum())
+        p = float(np.dot(w, [r["crossfit_loss"] for r in cf]) / w.sum())
+        crossfit = {
+            "base_loss": b,
+            "prompted_loss": p,
+            "rel_change": p / b - 1.0 if b else None,
+            "prompts": len(cf),
+            "below_base": sum(r["crossfit_loss"] < r["crossfit_base_loss"] for r in cf),
+        }
     return {
         "eval_on": res.eval_on,
         "steps": res.steps,
         "mean": mean,
+        "crossfit": crossfit,
         "prompts": rows,
         "norms": res.norms,
     }

@@ -209,6 +209,14 @@ class FixedEval:
         self.policy, self.frames, self.cache = policy, frames, cache
         self.idx = np.concatenate(picks) if picks else np.zeros(0, dtype=np.int64)
         self.rows = rows[self.idx]
+        # two folds of whole episodes, alternating within each task (the first and second held-out demo of a
+        # task): a step chosen on one fold is measured on the other (crossfit_selection)
+        ep = frames.episode[self.idx]
+        rank = {}
+        for t in np.unique(frames.task):
+            for r, e in enumerate(np.unique(frames.episode[frames.task == t])):
+                rank[int(e)] = r
+        self.folds = np.array([rank[int(e)] % 2 for e in ep], dtype=np.int64)
         self.num_prompts = num_prompts
         gen = torch.Generator().manual_seed(seed)
         # noise has the shape of the frames' action chunks, as in the tuning batches
@@ -421,9 +429,11 @@ def tune_prompts(
     # the step-0 candidate of every prompt is the zero prompt: the base policy, whose loss is base_pp
     best = torch.zeros_like(bank.prompts.detach())
     best_loss, best_step = base_pp.copy(), np.zeros(num_prompts, dtype=np.int64)
+    # per-frame evaluation losses at every evaluated step (row 0: the base), for the cross-fitted estimate
+    history: list[np.ndarray] | None = [ev.base.astype(np.float32)]
     state = Path(out_dir) if out_dir is not None else None
     if state is not None and resume and has_run_state(state, STATE_NAME):
-        step, log, eval_log, best, best_loss, best_step = _load(state, bank, opt, gen, meta)
+        step, log, eval_log, best, best_loss, best_step, history = _load(state, bank, opt, gen, meta)
     else:
         eval_log.append(_eval_record(0, base_pp, base_pp, ev))
 
@@ -465,15 +475,18 @@ def tune_prompts(
                 bar.set_postfix(loss=f"{rec['loss']:.4f}", base=f"{rec.get('base_loss', float('nan')):.4f}")
                 window, window_base = [], []
             if (cfg.eval_every and step % cfg.eval_every == 0) or step == cfg.steps:
-                now = ev.per_prompt(ev.frame_losses(bank.prompts.detach()))
+                frame_loss = ev.frame_losses(bank.prompts.detach())
+                now = ev.per_prompt(frame_loss)
                 eval_log.append(_eval_record(step, now, base_pp, ev))
+                if history is not None:
+                    history.append(frame_loss.astype(np.float32))
                 better = np.isfinite(now) & (now < best_loss)
                 if better.any():
                     sel = torch.from_numpy(np.flatnonzero(better))
                     best[sel] = bank.prompts.detach()[sel].clone()
                     best_loss[better], best_step[better] = now[better], step
             if state is not None and ((cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or step == cfg.steps):
-                _save(state, step, bank, opt, gen, meta, log, eval_log, best, best_loss, best_step)
+                _save(state, step, bank, opt, gen, meta, log, eval_log, best, best_loss, best_step, history)
     finally:
         bar.close()
     last = bank.prompts.detach().cpu().clone()
@@ -490,21 +503,30 @@ def tune_prompts(
     else:
         final = ev.per_prompt(ev.frame_losses(chosen))
     frames_pp = np.bincount(prompt_index, minlength=num_prompts)
+    cf = None
+    if cfg.select == "heldout" and history is not None and len(history) > 1:
+        cf = crossfit_selection(np.stack(history), ev.rows, ev.folds, num_prompts)
     report = []
     for p in range(num_prompts):
         b0, b1 = float(base_pp[p]), float(final[p])
-        report.append(
-            {
-                "prompt": p,
-                "base_loss": None if np.isnan(b0) else b0,
-                "prompted_loss": None if np.isnan(b1) else b1,
-                "rel_change": None if np.isnan(b0) or b0 == 0 else b1 / b0 - 1.0,
-                "step": int(steps_of[p]),
-                "frames": int(frames_pp[p]),
-                "eval_frames": int(counts[p]),
-                "prompt_norm": float(chosen[p].norm()),
-            }
-        )
+        row = {
+            "prompt": p,
+            "base_loss": None if np.isnan(b0) else b0,
+            "prompted_loss": None if np.isnan(b1) else b1,
+            "rel_change": None if np.isnan(b0) or b0 == 0 else b1 / b0 - 1.0,
+            "step": int(steps_of[p]),
+            "frames": int(frames_pp[p]),
+            "eval_frames": int(counts[p]),
+            "prompt_norm": float(chosen[p].norm()),
+        }
+        if cf is not None:
+            c_loss, c_base, c_n = float(cf[0][p]), float(cf[1][p]), int(cf[2][p])
+            row.update(
+                crossfit_base_loss=None if c_n == 0 else c_base,
+                crossfit_loss=None if c_n == 0 else c_loss,
+                crossfit_frames=c_n,
+            )
+        report.append(row)
     norms = norm_summary(chosen, base_norms, _image_tokens(policy))
     return TuneResult(
         prompts=chosen,
@@ -519,6 +541,43 @@ def tune_prompts(
     )
 
 
+def crossfit_selection(
+    history: np.ndarray, rows: np.ndarray, folds: np.ndarray, num_prompts: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """An honest estimate of choosing each prompt's step on the evaluation frames.
+
+    ``history`` (E, N): the loss of every evaluation frame at each evaluated step, row 0 the base (the zero
+    prompt); ``rows`` (N,) the frames' prompts; ``folds`` (N,) 0 / 1 (e.g. the first and second held-out
+    demonstration of a task). Selecting a step by the lowest loss and reporting that loss on the same frames
+    is optimistic (the minimum of noisy estimates); here the step is chosen on one fold and the loss
+    measured on the other, both ways. Returns per prompt the measured loss, the base loss on the same
+    frames, and their frame count (NaN, NaN, 0 where a prompt has no frames in one of the folds).
+    """
+    history = np.asarray(history, dtype=np.float64)
+    rows, folds = np.asarray(rows, dtype=np.int64), np.asarray(folds, dtype=np.int64)
+    loss, base, count = np.zeros(num_prompts), np.zeros(num_prompts), np.zeros(num_prompts, dtype=np.int64)
+    for f in (0, 1):
+        pick, meas = folds == f, folds != f
+        n_pick = np.bincount(rows[pick], minlength=num_prompts)
+        n_meas = np.bincount(rows[meas], minlength=num_prompts)
+        ok = (n_pick > 0) & (n_meas > 0)  # the same for both folds: the prompt has frames in each
+        # mean loss of every (step, prompt) on the choosing fold; the lowest one's step (ties: the earliest)
+        sums = np.stack([np.bincount(rows[pick], weights=h[pick], minlength=num_prompts) for h in history])
+        step = np.argmin(np.where(n_pick > 0, sums / np.maximum(n_pick, 1), np.inf), axis=0)
+        m_idx = np.flatnonzero(meas)
+        measured = np.bincount(rows[m_idx], weights=history[step[rows[m_idx]], m_idx], minlength=num_prompts)
+        at_base = np.bincount(rows[m_idx], weights=history[0, m_idx], minlength=num_prompts)
+        loss[ok] += measured[ok]
+        base[ok] += at_base[ok]
+        count[ok] += n_meas[ok]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (
+            np.where(count > 0, loss / np.maximum(count, 1), np.nan),
+            np.where(count > 0, base / np.maximum(count, 1), np.nan),
+            count,
+        )
+
+
 def _eval_record(step: int, now: np.ndarray, base: np.ndarray, ev: FixedEval) -> dict:
     w = ev.counts().astype(np.float64)
     ok = w > 0
@@ -530,8 +589,10 @@ def _eval_record(step: int, now: np.ndarray, base: np.ndarray, ev: FixedEval) ->
     }
 
 
-def _save(folder: Path, step, bank, opt, gen, meta, log, eval_log, best, best_loss, best_step) -> None:
+def _save(folder: Path, step, bank, opt, gen, meta, log, eval_log, best, best_loss, best_step, history) -> None:
     tensors = {"prompts": bank.prompts.detach().cpu(), "best": best.detach().cpu()}
+    if history is not None:
+        tensors["history"] = torch.from_numpy(np.stack(history).astype(np.float32))
     info = dict(
         meta,
         step=step,
@@ -553,6 +614,8 @@ def _load(folder: Path, bank, opt, gen, meta):
     with torch.no_grad():
         bank.prompts.copy_(t["prompts"])
     best_loss = np.array([np.nan if x is None else x for x in info["best_loss"]], dtype=np.float64)
+    # a state written before the per-frame history was kept resumes without the cross-fitted estimate
+    history = [h.numpy() for h in t["history"]] if "history" in t else None
     return (
         int(info["step"]),
         list(info.get("log", [])),
@@ -560,6 +623,7 @@ def _load(folder: Path, bank, opt, gen, meta):
         t["best"].to(bank.prompts.device),
         best_loss,
         np.asarray(info["best_step"], dtype=np.int64),
+        history,
     )
 
 
