@@ -60,6 +60,26 @@ def pipeline(tmp_path_factory):
     return root, ds, policy, episodes
 
 
+def test_prompt_losses_on_demonstrations(pipeline, tmp_path):
+    """``mapvla diagnose --policy --data``: the library's prompts against the base on given demos, same draws."""
+    import json
+
+    from mapvla.cli import main
+
+    root = pipeline[0]
+    out = tmp_path / "d.json"
+    argv = ["diagnose", "--library", str(root / "memory"), "--policy", str(root / "policy" / "checkpoint")]
+    main([*argv, "--data", str(DATA), "--episodes", "0", "2", "--out", str(out)])
+    pl = json.loads(out.read_text())["prompt_losses"]
+    assert pl["episodes"] == [0, 2] and set(pl) >= {"stage", "task", "universal", "frames"}
+    st = pl["stage"]
+    assert st["rel_change"] == pytest.approx(st["prompted_loss"] / st["base_loss"] - 1, rel=1e-4)
+    assert st["ci95"][0] <= st["rel_change"] <= st["ci95"][1] and st["ci95"][0] < st["ci95"][1]
+    assert st["prompts_evaluated"] > 0 and set(st["per_task"]) == {"libero_10/0"}
+    with pytest.raises(SystemExit):  # --data without --policy: one line, exit 2
+        main(["diagnose", "--library", str(root / "memory"), "--data", str(DATA)])
+
+
 def test_dataset_is_real_libero(pipeline):
     _, ds, _, episodes = pipeline
     assert len(ds) == 3 and all(ep.task_id == 0 and ep.suite == "libero_10" for ep in episodes)
@@ -88,9 +108,15 @@ def test_library_round_trip_and_replay(pipeline):
         obs = Observation(ep.states[t], ep.instruction, {c: v[t] for c, v in ep.images.items()})
         chunk = agent.act(obs)
         assert chunk.shape == (CFG.action_horizon, 7) and np.all(np.isfinite(chunk))
-        alphas.append(agent.last_info["alpha"])
+        info = agent.last_info
+        alphas.append(info["alpha"])
+        # alpha is the paper's softmax of the logged distances (T = 1): memory weight 1 / (1 + e^(d_mem - d_base))
+        assert info["alpha"] == pytest.approx(1 / (1 + np.exp(info["d_mem"] - info["d_base"])), rel=1e-6, abs=1e-9)
+        assert sum(info["d_mem_dims"]) == pytest.approx(info["d_mem"]) and info["d_base_dims"][-1] == pytest.approx(
+            info["d_base_gripper"]
+        )
     assert agent.stage == task.num_stages - 1  # replaying a demonstration reaches its last stage
-    assert all(0 <= a <= 1 for a in alphas)
+    assert len(set(np.round(alphas, 6))) > 1  # the weight moves with the chunks' agreement, it is not constant
 
 
 @pytest.mark.libero

@@ -183,7 +183,20 @@ def cmd_run(a: argparse.Namespace) -> None:
 def cmd_diagnose(a: argparse.Namespace) -> None:
     from mapvla.experiments.diagnostics import library_diagnostics
 
+    if (a.data is None) != (a.policy is None):
+        raise UserError("--data and --policy go together (the prompts' losses on those demonstrations)")
     out = library_diagnostics(a.library)
+    if a.data is not None:
+        from mapvla.experiments.diagnostics import prompt_losses_on_demos
+        from mapvla.offline.library import MemoryLibrary
+        from mapvla.policies import load_policy, resolve_device
+
+        policy = load_policy(a.policy, device=resolve_device(a.device))
+        lib = MemoryLibrary.load(a.library, fingerprint=policy.fingerprint())
+        ds = _open_dataset(a.data)
+        ids = list(a.episodes) if a.episodes else list(ds.episode_indices)
+        eps = [ds.episode(i, images=True, resize=policy.frame_transform()) for i in ids]
+        out["prompt_losses"] = dict(prompt_losses_on_demos(policy, lib, eps), dataset=str(a.data))
     print(json.dumps(out, indent=2))
     if a.out:
         Path(a.out).write_text(json.dumps(out, indent=2), encoding="utf-8")
@@ -431,9 +444,17 @@ def build_parser() -> argparse.ArgumentParser:
         serve_command.add_arguments(s)
         s.set_defaults(func=serve_command.run)
 
-    s = sub.add_parser("diagnose", help="segmentation agreement and stage-retrieval accuracy of a library")
+    s = sub.add_parser(
+        "diagnose",
+        help="segmentation agreement and stage-retrieval accuracy of a library; with --policy and --data, "
+        "its prompts' losses on those demos",
+    )
     s.add_argument("--library", required=True)
     s.add_argument("--out")
+    s.add_argument("--policy", help="with --data: the library's policy, for its prompts' losses on those demos")
+    s.add_argument("--data", help="demonstrations (a dataset folder) to measure the prompts on")
+    s.add_argument("--episodes", type=int, nargs="*", help="episode indices of --data (default: all)")
+    s.add_argument("--device", default="cpu", help="torch device for the policy (cpu, cuda[:N], mps, auto)")
     s.set_defaults(func=cmd_diagnose)
     return p
 

@@ -4,7 +4,9 @@
   the aligned labels and against the experts' own sub-goal annotations;
 - :func:`segmentation_agreement`: how well RDP + DTW stages match the expert's sub-goals;
 - :func:`record_videos`: rollouts with the current stage and alpha drawn on every frame, for a success and a
-  failure.
+  failure;
+- :func:`prompt_losses_on_demos`: a library's prompts against the base on demonstrations of one's choosing
+  (ones that neither the base, the tuning nor its step selection saw give the honest held-out change).
 """
 
 from __future__ import annotations
@@ -128,6 +130,64 @@ def library_diagnostics(library) -> dict:
     a :class:`MemoryLibrary`, or its folder."""
     lib = library if isinstance(library, MemoryLibrary) else MemoryLibrary.load(library)
     return {"segmentation": segmentation_agreement(lib), "retrieval": retrieval_accuracy(lib)}
+
+
+#: evaluation frames per prompt, at most, by granularity (about the same frame count for each)
+PROMPT_LOSS_FRAMES = {"stage": 40, "task": 300, "universal": 3000}
+
+
+def prompt_losses_on_demos(
+    policy,
+    library: MemoryLibrary,
+    episodes: list,
+    per_prompt: dict[str, int] | None = None,
+    draws: int = 4,
+    seed: int = 123,
+    resamples: int = 2000,
+) -> dict:
+    """The flow-matching loss of the library's prompts against the base's on ``episodes`` (loaded with images),
+    with the same fixed noise and flow time for both. Each episode is labelled with stages by alignment to its
+    task's reference (found by task identity). Per granularity: frame means, the relative change with a 95%
+    bootstrap interval over episodes (frames of one episode are not independent), how many prompts are below
+    the base; for stage prompts also the change per task."""
+    from mapvla.data.frames import FrameSet
+    from mapvla.offline.build import MemoryConfig, label_heldout
+    from mapvla.offline.tuning import FixedEval
+
+    caps = {**PROMPT_LOSS_FRAMES, **(per_prompt or {})}
+    pos, labels = label_heldout(library.tasks, episodes, MemoryConfig())
+    frames = FrameSet.from_episodes(episodes, cameras=policy.config.cameras, resize=policy.frame_transform())
+    task_pos, stage = pos[frames.episode], np.concatenate(labels)
+    rng = np.random.default_rng(seed)
+    out: dict = {"episodes": [int(e.episode_index) for e in episodes], "frames": len(frames)}
+    for g in [g for g in ("stage", "task", "universal") if g in library.prompts]:
+        lay = library.layout(g)
+        ev = FixedEval(policy, frames, lay.index(task_pos, stage), lay.num_prompts, caps[g], draws, seed)
+        prompted, base = ev.frame_losses(library.prompts[g]), ev.base
+        ep = frames.episode[ev.idx]
+        members = [np.flatnonzero(ep == e) for e in np.unique(ep)]
+        boot = []
+        for _ in range(resamples):
+            m = np.concatenate([members[i] for i in rng.integers(0, len(members), len(members))])
+            boot.append(prompted[m].mean() / base[m].mean() - 1)
+        pp, pb, ok = ev.per_prompt(prompted), ev.per_prompt(base), ev.counts() > 0
+        rec = {
+            "base_loss": float(base.mean()),
+            "prompted_loss": float(prompted.mean()),
+            "rel_change": float(prompted.mean() / base.mean() - 1),
+            "ci95": [float(x) for x in np.percentile(boot, [2.5, 97.5])],
+            "eval_frames": int(len(ev.idx)),
+            "prompts_evaluated": int(ok.sum()),
+            "prompts_below_base": int(np.sum(pp[ok] < pb[ok])),
+        }
+        if g == "stage":
+            rec["per_task"] = {
+                library.tasks[t].key: float(prompted[m].mean() / base[m].mean() - 1)
+                for t in range(len(library.tasks))
+                if (m := task_pos[ev.idx] == t).any()
+            }
+        out[g] = rec
+    return out
 
 
 def library_report_extras(library_dir) -> dict:
