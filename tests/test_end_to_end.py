@@ -152,7 +152,7 @@ def test_library_diagnostics_reach_the_report(pipeline, tmp_path):
     assert seg["num_stages"] >= 2 and 0 <= seg["accuracy"] <= 1
     # the library's own demos retrieve their own stages well (leave-one-demo-out): a broken retrieval or
     # a label misalignment drops this far below
-    assert ret["aligned"] >= 0.6 and ret["aligned_within_one"] >= ret["aligned"]
+    assert ret["aligned"] >= 0.6 and ret["aligned_within_one"] >= 0.95, ret  # retrieval is never far off
     md = diagnostics_markdown(diag)
     assert md.count("\n|") == 3  # header, rule, one task
     data = write_report(tmp_path / "r", {}, "pytest", extra={"diagnostics": diag, "diagnostics_markdown": md})
