@@ -64,7 +64,10 @@ class TuneConfig:
 
     steps: int = 3000
     batch_size: int = 32
-    lr: float = 3e-3
+    # chosen by held-out loss on the ten-task base (benchmarks/tuning_lr.py, results/libero10x16/tuning_sweep):
+    # at 3e-4 the held-out loss falls from the first evaluation on; at 1e-3 and 3e-3 it first rises, and at
+    # 3e-3 it is still above the base after 500 steps
+    lr: float = 3e-4
     weight_decay: float = 0.0
     warmup_steps: int = 100
     init_std: float = 0.0
