@@ -171,3 +171,42 @@ def test_task_action_std_floors_constant_columns():
 
     a = [np.array([[0.0, 1.0], [2.0, 1.0]]), np.array([[4.0, 1.0]])]
     np.testing.assert_allclose(task_action_std(a), [np.std([0.0, 2.0, 4.0]), 1e-3])
+
+
+def test_random_prompt_keeps_every_token_norm_and_nothing_else():
+    from mapvla.online.augmented import random_prompt_like
+
+    v = torch.randn(6, 16)
+    v[2] = 0.0  # a token the tuning left at zero
+    r = random_prompt_like(v, seed=5)
+    torch.testing.assert_close(r.norm(dim=-1), v.norm(dim=-1))
+    assert torch.equal(r[2], torch.zeros(16))
+    torch.testing.assert_close(random_prompt_like(v, seed=5), r)  # fixed by its seed
+    assert not torch.allclose(random_prompt_like(v, seed=6), r)
+    cos = torch.nn.functional.cosine_similarity(r[[0, 1, 3, 4, 5]], v[[0, 1, 3, 4, 5]], dim=-1)
+    assert cos.abs().max() < 0.9  # another direction (16-D Gaussian: |cos| < 0.9 with near certainty)
+
+
+@pytest.mark.parametrize("mode", ["stage", "mapvla"])
+def test_random_prompt_control_replaces_the_library_prompt(setup, mode):
+    """The control runs the same pipeline with a same-norm random prompt: a different chunk than the library's
+    prompt gives, and the same control prompt in every episode."""
+    policy, lib, eps = setup
+    ep = eps[0]
+    key = lib.tasks[lib.task_position(ep.instruction)].key
+    out = {}
+    for prompts in ("library", "random", "random"):
+        agent = MemoryAugmentedPolicy(policy, lib, AugmentConfig(mode=mode, prompts=prompts))
+        agent.reset(key, seed=2)
+        for t in range(6):
+            agent.observe(ep.states[t])
+        out.setdefault(prompts, []).append(agent.act(obs_of(ep, 6)))
+        stage = agent.stage
+    assert np.abs(out["library"][0] - out["random"][0]).max() > 1e-4
+    np.testing.assert_array_equal(out["random"][0], out["random"][1])
+    a = MemoryAugmentedPolicy(policy, lib, AugmentConfig(mode=mode, prompts="random"))
+    a.reset(key, seed=0)
+    lib_v = lib.prompt("stage", key, stage)
+    torch.testing.assert_close(a._prompt("stage", stage).norm(dim=-1), lib_v.norm(dim=-1))
+    with pytest.raises(ValueError, match="unknown prompts 'shuffled'"):
+        AugmentConfig(prompts="shuffled")

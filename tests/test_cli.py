@@ -93,3 +93,37 @@ def test_evaluation_workers_load_the_policy_on_the_chosen_device(monkeypatch):
         job.open()._agent(job.variants[0])
     assert seen == [(POLICY, "meta")]
     assert EvalJob(job.variants, job.protocol).device == "cpu"  # the default, as before
+
+
+def test_prompt_control_variants():
+    a = evaluate_args(
+        "--policy", POLICY, "--library", LIBRARY, "--modes", "base", "mapvla", "--prompts", "library", "random"
+    )
+    assert [(v.name, v.prompts) for v in _evaluate_variants(a)] == [
+        ("base", "library"),
+        ("mapvla", "library"),
+        ("mapvla+random", "random"),
+    ]
+    with pytest.raises(SystemExit):  # not a choice
+        evaluate_args("--policy", POLICY, "--prompts", "shuffled")
+
+
+def test_prompt_control_is_checked_and_part_of_a_variant_identity(tmp_path):
+    import json
+
+    from mapvla.eval.runner import EvaluationError, check_evaluation
+
+    proto = Protocol(tasks=(5,), trials=1, seeds=(7,))
+    with pytest.raises(EvaluationError, match="prompts 'random' needs a mode with prompts, not 'base'"):
+        check_evaluation([Variant("b", POLICY, "base", prompts="random")], proto, init_states=[50] * 10)
+    with pytest.raises(EvaluationError, match="prompts 'noise' is unknown; allowed: library, random"):
+        check_evaluation([Variant("m", POLICY, "mapvla", LIBRARY, prompts="noise")], proto, init_states=[50] * 10)
+    # a folder whose "mapvla" ran the library's prompts refuses a "mapvla" with the random control
+    (tmp_path / "episodes.jsonl").write_text(json.dumps({"variant": "mapvla", "task": 5, "seed": 7, "trial": 0}) + "\n")
+    old = {k: v for k, v in Variant("mapvla", POLICY, "mapvla", LIBRARY).__dict__.items() if k != "prompts"}
+    (tmp_path / "protocol.json").write_text(json.dumps({"protocol": {}, "variants": [old]}))  # written before the field
+    check_evaluation([Variant("mapvla", POLICY, "mapvla", LIBRARY)], proto, tmp_path, init_states=[50] * 10)
+    with pytest.raises(EvaluationError, match="mapvla"):
+        check_evaluation(
+            [Variant("mapvla", POLICY, "mapvla", LIBRARY, prompts="random")], proto, tmp_path, init_states=[50] * 10
+        )

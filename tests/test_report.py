@@ -178,7 +178,7 @@ def test_ensemble_option_variants_are_paired_with_base_and_mapvla(tmp_path):
     assert set(opt) == {"mapvla+action_std vs base", "mapvla+action_std vs mapvla"}
     assert opt["mapvla+action_std vs base"]["difference"] == pytest.approx(0.4)  # 9/10 vs 5/10 per task
     assert opt["mapvla+action_std vs mapvla"]["difference"] == pytest.approx(0.1)  # 9/10 vs 8/10
-    assert "Other ensemble settings" in (tmp_path / "report" / "report.md").read_text()
+    assert "Other settings of MAP-VLA" in (tmp_path / "report" / "report.md").read_text()
 
 
 def test_perturbation_table_says_which_cameras_each_perturbation_changes(tmp_path):

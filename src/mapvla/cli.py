@@ -107,8 +107,9 @@ def _evaluate_variants(a: argparse.Namespace) -> list:
     ensemble distance option (a non-default one is a variant of its own, ``mapvla+action_std``)."""
     from mapvla.eval.runner import Variant
 
-    def name(mode: str, norm: str, pert: str) -> str:
+    def name(mode: str, norm: str, pert: str, prompts: str = "library") -> str:
         n = mode if norm == "none" else f"{mode}+{norm}"
+        n = n if prompts == "library" else f"{n}+{prompts}"
         return n if pert == "none" else f"{n}@{pert}"
 
     if a.server is not None:  # the server holds the policy, its memory and its ensemble setting
@@ -120,10 +121,20 @@ def _evaluate_variants(a: argparse.Namespace) -> list:
     if a.library is None and any(m != "base" for m in a.modes):
         raise UserError(f"modes {[m for m in a.modes if m != 'base']} need --library (a memory library folder)")
     return [
-        Variant(name(m, n, p), a.policy, m, None if m == "base" else a.library, p, a.temperature, normalize=n)
+        Variant(
+            name(m, n, p, pr),
+            a.policy,
+            m,
+            None if m == "base" else a.library,
+            p,
+            a.temperature,
+            normalize=n,
+            prompts=pr,
+        )
         for p in a.perturbations
         for m in a.modes
         for n in (a.normalize if m == "mapvla" else ["none"])
+        for pr in (["library"] if m == "base" else a.prompts)
     ]
 
 
@@ -136,6 +147,8 @@ def cmd_evaluate(a: argparse.Namespace) -> None:
         raise UserError("--policy is required (or --server ws://HOST:PORT to evaluate a running server)")
     if a.server is not None and a.normalize != ["none"]:
         raise UserError("--normalize is the server's setting with --server (mapvla serve --normalize ...)")
+    if a.server is not None and a.prompts != ["library"]:
+        raise UserError("--prompts random is evaluated in process, not through --server")
     variants = _evaluate_variants(a)
     device = resolve_device(a.device)
     eps = evaluate(
@@ -397,7 +410,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["base", "universal", "task", "stage", "mapvla"],
     )
     s.add_argument("--perturbations", nargs="+", default=["none"])
-    from mapvla.online.augmented import NORMALIZE
+    from mapvla.online.augmented import NORMALIZE, PROMPTS
 
     s.add_argument("--temperature", type=float, default=1.0, help="ensembling temperature (mapvla; paper: 1)")
     s.add_argument(
@@ -407,6 +420,14 @@ def build_parser() -> argparse.ArgumentParser:
         choices=NORMALIZE,
         help="ensemble distance (mapvla): none (the paper) and/or action_std (each dimension over the demos' "
         "action std); several give one paired variant each",
+    )
+    s.add_argument(
+        "--prompts",
+        nargs="+",
+        default=["library"],
+        choices=PROMPTS,
+        help="prompts of the memory modes: library (the tuned ones) and/or random (a control: each prompt a random "
+        "direction of the same norm per token); several give one paired variant each (e.g. mapvla+random)",
     )
     s.add_argument("--workers", type=int, default=2, help="parallel workers, one CPU thread each (0: in this process)")
     s.add_argument("--backend", choices=["process", "inline", "ray"], default="process", help="where workers run")

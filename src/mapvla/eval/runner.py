@@ -78,6 +78,7 @@ class Variant:
     temperature: float = 1.0
     server: str | None = None
     normalize: str = "none"  # the ensemble's distance (mapvla mode): "none" (the paper) or "action_std"
+    prompts: str = "library"  # "library" (the tuned prompts) or "random" (the same-norm random control)
 
 
 @dataclass(frozen=True)
@@ -174,7 +175,7 @@ def protocol_identity(protocol: Protocol | dict) -> dict:
 def _variant_identity(v: dict) -> dict:
     d = {
         k: v.get(k, getattr(Variant, k, None))
-        for k in ("policy", "mode", "library", "perturbation", "temperature", "normalize")
+        for k in ("policy", "mode", "library", "perturbation", "temperature", "normalize", "prompts")
     }
     d["server"] = v.get("server")
     for k in ("policy", "library"):
@@ -193,7 +194,7 @@ def check_evaluation(
 
     ``init_states``: the number of init states of each task of the suite (default: read from LIBERO)."""
     from mapvla.envs.perturbations import get_perturbation
-    from mapvla.online.augmented import MODES, NORMALIZE
+    from mapvla.online.augmented import MODES, NORMALIZE, PROMPTS
 
     if not variants:
         raise EvaluationError("variants: none given; evaluate needs at least one")
@@ -237,6 +238,10 @@ def check_evaluation(
             raise EvaluationError(f"{where}: temperature {v.temperature}; must be > 0")
         if v.normalize not in NORMALIZE:
             raise EvaluationError(f"{where}: normalize {v.normalize!r} is unknown; allowed: {', '.join(NORMALIZE)}")
+        if v.prompts not in PROMPTS:
+            raise EvaluationError(f"{where}: prompts {v.prompts!r} is unknown; allowed: {', '.join(PROMPTS)}")
+        if v.prompts != "library" and v.mode == "base":
+            raise EvaluationError(f"{where}: prompts {v.prompts!r} needs a mode with prompts, not 'base'")
         try:
             get_perturbation(v.perturbation)
         except ValueError as e:
@@ -455,7 +460,9 @@ class EvalWorker:
                 self.libraries[v.library] = MemoryLibrary.load(v.library, fingerprint=policy.fingerprint())
             library = self.libraries[v.library]
         agent = MemoryAugmentedPolicy(
-            policy, library, AugmentConfig(mode=v.mode, temperature=v.temperature, normalize=v.normalize)
+            policy,
+            library,
+            AugmentConfig(mode=v.mode, temperature=v.temperature, normalize=v.normalize, prompts=v.prompts),
         )
         return agent, library is not None
 

@@ -626,7 +626,12 @@ def write_report(
         # folder: paired with the base and with the paper's MAP-VLA on the same episodes
         options = sorted(v for v in sec.cells if v.startswith("mapvla+") and "@" not in v)
         if options:
-            md += ["Other ensemble settings of MAP-VLA, on the same (task, init state, seed):", ""]
+            md += [
+                "Other settings of MAP-VLA (`+action_std`: the ensemble distance over the demos' action std; "
+                "`+random`: every prompt replaced by a random one of the same norm per token, a control), on the "
+                "same (task, init state, seed):",
+                "",
+            ]
             md += [task_table(sec, ["base", "mapvla", *options], ABLATION_LABELS), ""]
             opt_md, opt = paired_rows(
                 sec, [(b, v) for v in options for b in ("base", "mapvla") if b in sec.cells], ABLATION_LABELS

@@ -31,6 +31,11 @@ MODES = ("base", "universal", "task", "stage", "mapvla")
 # squared L2; "action_std" divides every action dimension by the std of that dimension over the task's
 # demonstration actions in the library (a documented option, never the default)
 NORMALIZE = ("none", "action_std")
+# where the prompts come from: "library" (the tuned ones: the method) or "random" (a control: every prompt
+# replaced by a random direction with the same norm per token, fixed per (granularity, task, stage); zero
+# prompts stay zero). The control keeps the size of the perturbation and the ensemble's reference-guided
+# choice between two chunks, and takes away what the tuning learned
+PROMPTS = ("library", "random")
 
 
 @dataclass(frozen=True)
@@ -40,6 +45,7 @@ class AugmentConfig:
     temperature: float = 1.0  # alpha = softmax(-d / temperature); 1.0 is the paper's formula
     num_steps: int | None = None  # Euler steps; None: the policy's default
     normalize: str = "none"  # ensemble distance: "none" (the paper) or "action_std" (see NORMALIZE)
+    prompts: str = "library"  # "library" (the method) or "random" (a control, see PROMPTS)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -48,6 +54,17 @@ class AugmentConfig:
             raise ValueError("temperature must be > 0")
         if self.normalize not in NORMALIZE:
             raise ValueError(f"unknown normalize {self.normalize!r}; choose one of {NORMALIZE}")
+        if self.prompts not in PROMPTS:
+            raise ValueError(f"unknown prompts {self.prompts!r}; choose one of {PROMPTS}")
+
+
+def random_prompt_like(prompt: torch.Tensor, seed: int) -> torch.Tensor:
+    """A random prompt with ``prompt``'s norm at every token position (``(m, d)``): Gaussian directions from
+    ``seed``; a token whose prompt is zero stays zero."""
+    g = torch.Generator().manual_seed(int(seed))
+    r = torch.randn(prompt.shape, generator=g, dtype=torch.float32)
+    norm = prompt.detach().float().norm(dim=-1, keepdim=True)
+    return (r / r.norm(dim=-1, keepdim=True).clamp_min(1e-12) * norm).to(prompt.dtype)
 
 
 class MemoryAugmentedPolicy:
@@ -76,6 +93,15 @@ class MemoryAugmentedPolicy:
         self.history: list[np.ndarray] = []
         self.generator = torch.Generator().manual_seed(0)
         self.last_info: dict = {}
+
+    def _prompt(self, granularity: str, stage: int) -> torch.Tensor:
+        """The prompt of the current task at ``stage`` (the library's, or its random control)."""
+        v = self.library.prompt(granularity, self.library.tasks[self.task_pos].key, stage)
+        if self.config.prompts == "random":
+            # one fixed direction per (granularity, task, stage): the same control prompt in every episode
+            pos = 0 if granularity == "universal" else self.task_pos
+            v = random_prompt_like(v, 7919 * ("universal", "task", "stage").index(granularity) + 1009 * pos + stage)
+        return v
 
     @property
     def uses_retrieval(self) -> bool:
@@ -145,11 +171,10 @@ class MemoryAugmentedPolicy:
         if mode == "base":
             chunk = pol.sample_actions(base, inp, noise, steps)[0]
         elif mode in ("universal", "task", "stage"):
-            key = self.library.tasks[self.task_pos].key
-            v = self.library.prompt(mode, key, self.stage if mode == "stage" else 0).to(pol.device)
+            v = self._prompt(mode, self.stage if mode == "stage" else 0).to(pol.device)
             chunk = pol.sample_actions(base.add(v), inp, noise, steps)[0]
         else:
-            v = self.library.prompt("stage", self.library.tasks[self.task_pos].key, self.stage).to(pol.device)
+            v = self._prompt("stage", self.stage).to(pol.device)
             both = PrefixEmbedding(
                 torch.cat([base.tokens, base.tokens + v.to(base.tokens.dtype)]),
                 torch.cat([base.mask, base.mask]),
