@@ -15,12 +15,31 @@ mapvla train --data $D --out $R/policy --holdout-per-task 2 --train.steps 6000 \
 # 12 min
 mapvla build-memory --policy $R/policy/checkpoint_best --data $D --out $R/memory \
   --holdout-per-task 2 --memory.tune.steps 500 --memory.tune.select heldout --memory.tune.eval_every 100
-# 32 min per 10 init states: 10 tasks x init states 0-9 x seed 7, base and MAP-VLA paired (200 episodes);
-# then init states 10-19 added to the same folder
-mapvla evaluate --policy $R/policy/checkpoint_best --library $R/memory --modes base mapvla \
-  --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.trials 10 --protocol.seeds 7 --workers 2 --out $R/eval/main
-mapvla evaluate --policy $R/policy/checkpoint_best --library $R/memory --modes base mapvla \
-  --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.trials 20 --protocol.seeds 7 --workers 2 --out $R/eval/main
+# 32-37 min per block of 10 init states (200 episodes): 10 tasks x seed 7, base and MAP-VLA paired; blocks
+# 0-9 and 10-19 on 2026-12-16 afternoon, 20-29, 30-39, 40-49 the same evening (each block its own request into
+# the same folder; parts of blocks 20 and 30 shared the cores with test runs and a CI run: outcomes do not
+# depend on load, timings do). The evaluation code of all five blocks is that of commit a173d18.
+for f in 0 10 20 30 40; do
+  mapvla evaluate --policy $R/policy/checkpoint_best --library $R/memory --modes base mapvla \
+    --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.first_trial $f --protocol.trials 10 --protocol.seeds 7 \
+    --workers 2 --out $R/eval/main
+done
 # the committed copies: artifacts/pi0tiny-libero10x16/checkpoint (= $R/policy/checkpoint_best),
 # artifacts/memory-libero10x16 (= $R/memory), results/libero10x16/eval (= $R/eval/main)
-mapvla report --main results/libero10x16/eval --library artifacts/memory-libero10x16 --out results/libero10x16
+mapvla report --main results/libero10x16/eval --library artifacts/memory-libero10x16 --out results/report
+cp results/report/experiment.json results/experiment.json
+
+# Prompt tuning, learning rate and batch by held-out loss on this base (5 min each, 2 threads, cores otherwise
+# idle): results/libero10x16/tuning_sweep/, docs/policy.md
+python benchmarks/tuning_lr.py --data $D --policy artifacts/pi0tiny-libero10x16/checkpoint \
+  --demos-per-task 16 --holdout 2 --lrs 3e-4 1e-3 --batch 32 --steps 540 --eval-every 135 --eval-frames 16 \
+  --threads 2 --out results/libero10x16/tuning_sweep/batch32.json
+python benchmarks/tuning_lr.py --data $D --policy artifacts/pi0tiny-libero10x16/checkpoint \
+  --demos-per-task 16 --holdout 2 --lrs 3e-3 1e-2 --batch 288 --steps 60 --eval-every 15 --eval-frames 16 \
+  --threads 2 --out results/libero10x16/tuning_sweep/batch288.json
+# The committed prompts on 20 demonstrations that nothing saw (another collection seed; 8.5 min to collect,
+# 1.5 min to measure): results/libero10x16/prompt_losses_fresh.json
+mapvla collect --tasks 0 1 2 3 4 5 6 7 8 9 --demos-per-task 2 --seed 1000 --workers 2 --out runs/data/libero10-fresh
+python scripts/dataset_manifest.py runs/data/libero10-fresh artifacts/data/libero10-fresh2.manifest.json --verify
+mapvla diagnose --library artifacts/memory-libero10x16 --policy artifacts/pi0tiny-libero10x16/checkpoint \
+  --data runs/data/libero10-fresh --out results/libero10x16/prompt_losses_fresh.json
