@@ -179,6 +179,12 @@ def test_ensemble_option_variants_are_paired_with_base_and_mapvla(tmp_path):
     assert opt["mapvla+action_std vs base"]["difference"] == pytest.approx(0.4)  # 9/10 vs 5/10 per task
     assert opt["mapvla+action_std vs mapvla"]["difference"] == pytest.approx(0.1)  # 9/10 vs 8/10
     assert "Other settings of MAP-VLA" in (tmp_path / "report" / "report.md").read_text()
+    # an option run on a slice (init states 0-4): its table covers that slice for every variant
+    eps = [e for e in eps if e["variant"] != "mapvla+action_std" or e["trial"] < 5]
+    _write(tmp_path / "slice", eps)
+    write_report(tmp_path / "r2", {"main": tmp_path / "slice"}, "pytest")
+    opts = (tmp_path / "r2" / "report.md").read_text().split("Other settings of MAP-VLA")[1].split("| Comparison")[0]
+    assert "(5/10)" not in opts and "| Base VLA | 100.0% (5/5)" in opts  # base over init states 0-4 only
 
 
 def test_perturbation_table_says_which_cameras_each_perturbation_changes(tmp_path):

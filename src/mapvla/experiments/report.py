@@ -632,7 +632,9 @@ def write_report(
                 "same (task, init state, seed):",
                 "",
             ]
-            md += [task_table(sec, ["base", "mapvla", *options], ABLATION_LABELS), ""]
+            # over the units every one of them ran (an option usually runs on a slice of the main pairs)
+            opt_sec = common_units(sec, ["base", "mapvla", *options])
+            md += [_protocol_line(opt_sec), "", task_table(opt_sec, ["base", "mapvla", *options], ABLATION_LABELS), ""]
             opt_md, opt = paired_rows(
                 sec, [(b, v) for v in options for b in ("base", "mapvla") if b in sec.cells], ABLATION_LABELS
             )
