@@ -43,3 +43,8 @@ mapvla collect --tasks 0 1 2 3 4 5 6 7 8 9 --demos-per-task 2 --seed 1000 --work
 python scripts/dataset_manifest.py runs/data/libero10-fresh artifacts/data/libero10-fresh2.manifest.json --verify
 mapvla diagnose --library artifacts/memory-libero10x16 --policy artifacts/pi0tiny-libero10x16/checkpoint \
   --data runs/data/libero10-fresh --out results/libero10x16/prompt_losses_fresh.json
+
+# The random-prompt control on init states 0-9 (100 episodes, 20 min on 2 workers; the first 9 min shared the
+# cores with a CI run): mapvla+random, paired with base and MAP-VLA in the report
+mapvla evaluate --policy $R/policy/checkpoint_best --library $R/memory --modes mapvla --prompts random \
+  --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.trials 10 --protocol.seeds 7 --workers 2 --out $R/eval/main
