@@ -198,14 +198,16 @@ def cmd_diagnose(a: argparse.Namespace) -> None:
 
     if (a.data is None) != (a.policy is None):
         raise UserError("--data and --policy go together (the prompts' losses on those demonstrations)")
-    out = library_diagnostics(a.library)
+    from mapvla.offline.library import MemoryLibrary
+
+    lib = MemoryLibrary.load(a.library)  # once, for both the diagnostics and the prompt losses
+    out = library_diagnostics(lib)
     if a.data is not None:
         from mapvla.experiments.diagnostics import prompt_losses_on_demos
-        from mapvla.offline.library import MemoryLibrary
         from mapvla.policies import load_policy, resolve_device
 
         policy = load_policy(a.policy, device=resolve_device(a.device))
-        lib = MemoryLibrary.load(a.library, fingerprint=policy.fingerprint())
+        lib.check_policy(policy.fingerprint(), where=str(a.library))  # as MemoryLibrary.load(fingerprint=) says it
         ds = _open_dataset(a.data)
         ids = list(a.episodes) if a.episodes else list(ds.episode_indices)
         eps = [ds.episode(i, images=True, resize=policy.frame_transform()) for i in ids]

@@ -101,11 +101,7 @@ def block_rows(sec: Section, base: str, var: str, labels: dict[str, str], size: 
         if c is None:
             continue
         out[f"{s0}-{s0 + size - 1}"] = c.to_dict()
-        rows.append(
-            f"| {s0}-{s0 + size - 1} | {c.pairs} | {pct(c.baseline_success)} | {pct(c.variant_success)} | "
-            f"{100 * c.difference:+.1f} pts | [{100 * c.ci_low:+.1f}, {100 * c.ci_high:+.1f}] | "
-            f"{c.improved} / {c.worsened} | {c.mcnemar_p:.3g} |"
-        )
+        rows.append(f"| {s0}-{s0 + size - 1} | {_comparison_cells(c)}")
     return "\n".join(rows), out
 
 
@@ -202,6 +198,15 @@ def summary_table(sec: Section, variants: list[str], labels: dict[str, str] | No
     return "\n".join(rows)
 
 
+def _comparison_cells(c, bold: bool = False) -> str:
+    """The cells of a paired comparison's table row after its first (pairs ... McNemar p)."""
+    diff = f"{100 * c.difference:+.1f} pts"
+    return (
+        f"{c.pairs} | {pct(c.baseline_success)} | {pct(c.variant_success)} | {f'**{diff}**' if bold else diff} | "
+        f"[{100 * c.ci_low:+.1f}, {100 * c.ci_high:+.1f}] | {c.improved} / {c.worsened} | {c.mcnemar_p:.3g} |"
+    )
+
+
 def paired_rows(sec: Section, pairs: list[tuple[str, str]], labels: dict[str, str] | None = None) -> tuple[str, dict]:
     """The paired comparison table (same task, init state and seed) and its JSON."""
     labels = labels or {}
@@ -216,11 +221,7 @@ def paired_rows(sec: Section, pairs: list[tuple[str, str]], labels: dict[str, st
         if c is None:
             continue
         out[f"{var} vs {base}"] = c.to_dict()
-        rows.append(
-            f"| {labels.get(var, var)} vs {labels.get(base, base)} | {c.pairs} | {pct(c.baseline_success)} | "
-            f"{pct(c.variant_success)} | **{100 * c.difference:+.1f} pts** | "
-            f"[{100 * c.ci_low:+.1f}, {100 * c.ci_high:+.1f}] | {c.improved} / {c.worsened} | {c.mcnemar_p:.3g} |"
-        )
+        rows.append(f"| {labels.get(var, var)} vs {labels.get(base, base)} | {_comparison_cells(c, bold=True)}")
     note = (
         "*Pairs: the same (task, init state, seed) and policy noise under both variants. Interval: percentile "
         "bootstrap of the mean paired difference, resampling pairs within each task (10,000 resamples). "

@@ -280,31 +280,27 @@ def build_memory(
     return lib
 
 
+def _weighted_change(rows: list[dict], weight: str, base: str, prompted: str) -> dict | None:
+    """Frame-weighted mean base and prompted loss of ``rows`` (weights ``row[weight]``) and their relative change."""
+    w = np.array([r[weight] for r in rows], dtype=np.float64)
+    if not rows or w.sum() <= 0:
+        return None
+    b = float(np.dot(w, [r[base] for r in rows]) / w.sum())
+    p = float(np.dot(w, [r[prompted] for r in rows]) / w.sum())
+    return {"base_loss": b, "prompted_loss": p, "rel_change": p / b - 1.0 if b else None}
+
+
 def granularity_report(res, names: list[dict]) -> dict:
     """One granularity's part of ``tuning_report.json``: every prompt's losses and a frame-weighted mean."""
     rows = [dict(n, **r) for n, r in zip(names, res.report, strict=True)]
     ok = [r for r in rows if r["base_loss"] is not None and r["prompted_loss"] is not None]
-    w = np.array([r["eval_frames"] for r in ok], dtype=np.float64)
-    mean = None
-    if ok and w.sum() > 0:
-        b = float(np.dot(w, [r["base_loss"] for r in ok]) / w.sum())
-        p = float(np.dot(w, [r["prompted_loss"] for r in ok]) / w.sum())
-        mean = {"base_loss": b, "prompted_loss": p, "rel_change": p / b - 1.0 if b else None}
+    mean = _weighted_change(ok, "eval_frames", "base_loss", "prompted_loss")
     # the same with each prompt's step chosen on one held-out fold and measured on the other (unbiased by
     # the choice): prompts with frames in both folds
     cf = [r for r in rows if r.get("crossfit_frames")]
-    crossfit = None
-    if cf:
-        w = np.array([r["crossfit_frames"] for r in cf], dtype=np.float64)
-        b = float(np.dot(w, [r["crossfit_base_loss"] for r in cf]) / w.sum())
-        p = float(np.dot(w, [r["crossfit_loss"] for r in cf]) / w.sum())
-        crossfit = {
-            "base_loss": b,
-            "prompted_loss": p,
-            "rel_change": p / b - 1.0 if b else None,
-            "prompts": len(cf),
-            "below_base": sum(r["crossfit_loss"] < r["crossfit_base_loss"] for r in cf),
-        }
+    crossfit = _weighted_change(cf, "crossfit_frames", "crossfit_base_loss", "crossfit_loss")
+    if crossfit is not None:
+        crossfit.update(prompts=len(cf), below_base=sum(r["crossfit_loss"] < r["crossfit_base_loss"] for r in cf))
     return {
         "eval_on": res.eval_on,
         "steps": res.steps,
