@@ -127,3 +127,20 @@ def test_prompt_control_is_checked_and_part_of_a_variant_identity(tmp_path):
         check_evaluation(
             [Variant("mapvla", POLICY, "mapvla", LIBRARY, prompts="random")], proto, tmp_path, init_states=[50] * 10
         )
+
+
+def test_report_checks_prompt_loss_files_before_the_library_diagnostics(tmp_path, capsys, monkeypatch):
+    import mapvla.experiments.diagnostics as diagnostics
+
+    def no_work(*a, **k):
+        raise AssertionError("the library's diagnostics ran before the bad file was refused")
+
+    monkeypatch.setattr(diagnostics, "library_report_extras", no_work)
+    bad = tmp_path / "losses.json"
+    bad.write_text('{"segmentation": {}}')
+    with pytest.raises(SystemExit) as e:
+        main(["report", "--library", LIBRARY, "--prompt-losses", str(bad), "--out", str(tmp_path / "r")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and str(bad) in err and "prompt_losses" in err
+    assert not (tmp_path / "r").exists()

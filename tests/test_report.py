@@ -219,3 +219,51 @@ def test_main_result_by_block_of_init_states(tmp_path):
     # one block: no block table
     _write(tmp_path / "one", _episodes())
     assert "paired_main_by_block" not in write_report(tmp_path / "r1", {"main": tmp_path / "one"}, "pytest")
+
+
+def _prompt_losses(**stage):
+    rec = dict(
+        base_loss=0.2243,
+        prompted_loss=0.2270,
+        rel_change=0.0119,
+        ci95=[-0.0057, 0.0315],
+        eval_frames=4683,
+        prompts_evaluated=143,
+        prompts_below_base=58,
+    )
+    rec.update(stage)
+    return {"prompt_losses": {"episodes": list(range(20)), "frames": 6626, "stage": rec, "dataset": "d/fresh"}}
+
+
+def test_prompt_losses_on_other_demos_reach_the_report(tmp_path):
+    from mapvla.experiments.report import load_prompt_losses
+
+    f = tmp_path / "fresh.json"
+    f.write_text(json.dumps(_prompt_losses()))
+    write_report(tmp_path / "r", {}, "pytest", extra={"prompt_losses": [load_prompt_losses(f)]})
+    md = (tmp_path / "r" / "report.md").read_text()
+    assert "| `d/fresh` | 20 | stage | 0.2243 | 0.2270 | +1.2% [-0.6, +3.1] | 58/143 |" in md
+    data = json.loads((tmp_path / "r" / "experiment.json").read_text())
+    assert data["prompt_losses"][0]["prompt_losses"]["stage"]["prompts_below_base"] == 58
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        (None, "no such file"),
+        ("{not json", "not a JSON file"),
+        (json.dumps({"segmentation": {}}), "no 'prompt_losses'"),
+        (json.dumps({"prompt_losses": {"episodes": []}}), "no universal, task or stage entry"),
+        (json.dumps({"prompt_losses": {"stage": {"base_loss": 1.0}}}), "prompt_losses.stage lacks prompted_loss"),
+    ],
+)
+def test_a_bad_prompt_losses_file_is_named_in_one_line(tmp_path, content, message):
+    from mapvla.experiments.report import load_prompt_losses
+    from mapvla.shared.errors import InputError
+
+    f = tmp_path / "x.json"
+    if content is not None:
+        f.write_text(content)
+    with pytest.raises(InputError, match=message) as e:
+        load_prompt_losses(f)
+    assert str(f) in str(e.value) and "\n" not in str(e.value)

@@ -26,7 +26,8 @@ for f in 0 10 20 30 40; do
 done
 # the committed copies: artifacts/pi0tiny-libero10x16/checkpoint (= $R/policy/checkpoint_best),
 # artifacts/memory-libero10x16 (= $R/memory), results/libero10x16/eval (= $R/eval/main)
-mapvla report --main results/libero10x16/eval --library artifacts/memory-libero10x16 --out results/report
+mapvla report --main results/libero10x16/eval --library artifacts/memory-libero10x16 \
+  --prompt-losses results/libero10x16/prompt_losses_fresh.json --out results/report
 cp results/report/experiment.json results/experiment.json
 
 # Prompt tuning, learning rate and batch by held-out loss on this base (5 min each, 2 threads, cores otherwise

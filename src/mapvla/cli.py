@@ -173,14 +173,18 @@ def cmd_evaluate(a: argparse.Namespace) -> None:
 
 
 def cmd_report(a: argparse.Namespace) -> None:
-    from mapvla.experiments.report import write_report
+    from mapvla.experiments.report import load_prompt_losses, write_report
 
     sections = {k: getattr(a, k) for k in ("main", "perturbations", "fewshot") if getattr(a, k)}
+    # checked before the library's diagnostics run (they take a while)
+    losses = [load_prompt_losses(f) for f in a.prompt_losses or []]
     extra = {}
     if a.library:
         from mapvla.experiments.diagnostics import library_report_extras
 
         extra = library_report_extras(a.library)
+    if losses:
+        extra["prompt_losses"] = losses
     write_report(a.out, sections, a.command_line, extra=extra)
     print(f"report: {Path(a.out) / 'report.md'}")
 
@@ -454,6 +458,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--perturbations")
     s.add_argument("--fewshot")
     s.add_argument("--library", help="memory library: adds its segmentation and retrieval diagnostics")
+    s.add_argument(
+        "--prompt-losses",
+        nargs="+",
+        metavar="FILE",
+        help="files of mapvla diagnose --policy --data --out: the prompts' losses on those demonstrations",
+    )
     s.add_argument("--out", required=True)
     s.set_defaults(func=cmd_report)
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from mapvla.eval.runner import Cell, read_episodes, summarize, variant_mean
 from mapvla.eval.stats import compare_variants, wilson
+from mapvla.shared.errors import InputError
 from mapvla.shared.io import write_json
 from mapvla.shared.provenance import machine_description
 
@@ -585,6 +586,59 @@ def tuning_report_markdown(rep: dict) -> str:
     return "\n".join(lines)
 
 
+_PROMPT_LOSS_FIELDS = ("base_loss", "prompted_loss", "rel_change", "ci95", "prompts_below_base", "prompts_evaluated")
+
+
+def load_prompt_losses(path: str | os.PathLike) -> dict:
+    """A ``mapvla diagnose --policy --data --out`` file, checked for what the report's table reads."""
+    f = Path(path)
+    try:
+        doc = json.loads(f.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(f"{f}: no such file (write it with mapvla diagnose --policy P --data D --out {f})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise InputError(f"{f}: not a JSON file ({e})") from None
+    pl = doc.get("prompt_losses") if isinstance(doc, dict) else None
+    if not isinstance(pl, dict):
+        raise InputError(f"{f}: no 'prompt_losses' (mapvla diagnose writes it only with --policy and --data)")
+    grans = [g for g in ("universal", "task", "stage") if isinstance(pl.get(g), dict)]
+    if not grans:
+        raise InputError(f"{f}: 'prompt_losses' holds no universal, task or stage entry")
+    for g in grans:
+        missing = [k for k in _PROMPT_LOSS_FIELDS if k not in pl[g]]
+        if missing:
+            raise InputError(f"{f}: prompt_losses.{g} lacks {', '.join(missing)}")
+    return {"file": str(f), "prompt_losses": pl}
+
+
+def prompt_losses_markdown(runs: list[dict]) -> str:
+    """The prompts against the base on demonstrations measured apart from the library (``mapvla diagnose
+    --policy --data --out``): per file and granularity, the frame means, the relative change with its 95%
+    bootstrap interval over episodes, and how many prompts are below the base. Nothing here chose a step, so
+    on demonstrations that neither training nor tuning saw this is the unbiased figure."""
+    lines = [
+        "The prompts on demonstrations measured apart from the library (`mapvla diagnose --policy --data`; same "
+        "fixed noise and flow time for prompt and base; interval: bootstrap over episodes):",
+        "",
+        "| Demonstrations | episodes | granularity | base loss | prompted loss | change (95% CI) | "
+        "prompts below base |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for run in runs:
+        pl = run["prompt_losses"]
+        for g in ("universal", "task", "stage"):
+            r = pl.get(g)
+            if not r:
+                continue
+            lo, hi = r["ci95"]
+            lines.append(
+                f"| `{pl.get('dataset', run.get('file', '?'))}` | {len(pl.get('episodes', []))} | {g} | "
+                f"{r['base_loss']:.4f} | {r['prompted_loss']:.4f} | {100 * r['rel_change']:+.1f}% "
+                f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {r['prompts_below_base']}/{r['prompts_evaluated']} |"
+            )
+    return "\n".join(lines)
+
+
 def write_report(
     out_dir: str | os.PathLike,
     sections: dict[str, str | os.PathLike],
@@ -799,6 +853,8 @@ def write_report(
 
     if extra.get("tuning_report"):
         blocks.setdefault(7, ["## 7. Diagnostics", ""]).extend([tuning_report_markdown(extra["tuning_report"]), ""])
+    if extra.get("prompt_losses"):
+        blocks.setdefault(7, ["## 7. Diagnostics", ""]).extend([prompt_losses_markdown(extra["prompt_losses"]), ""])
     if extra.get("diagnostics_markdown"):
         blocks.setdefault(7, ["## 7. Diagnostics", ""]).extend([extra["diagnostics_markdown"], ""])
     if extra.get("videos"):
