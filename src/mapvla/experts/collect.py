@@ -29,9 +29,7 @@ import importlib
 import importlib.util
 import json
 import os
-import platform
 import shutil
-import subprocess
 import sys
 import time
 import traceback
@@ -54,6 +52,7 @@ from mapvla.data.lerobot import (
 from mapvla.envs.base import CAMERAS
 from mapvla.shared.errors import InputError
 from mapvla.shared.io import write_json
+from mapvla.shared.provenance import code_version, machine_description
 
 STAGING = "mapvla/staging"
 MANIFEST = "mapvla/manifest.json"
@@ -802,34 +801,6 @@ def _rerender_summary(episodes: list[dict]) -> dict:
         "episodes_checked": len(diffs),
         "max_abs_diff": max(diffs) if diffs else None,
     }
-
-
-def code_version() -> str:
-    try:
-        res = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-            cwd=Path(__file__).resolve().parent,
-        )
-        return res.stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
-def machine_description() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    system = f"{platform.system()} {platform.release()}"
-    return f"{cpu}, {os.cpu_count()} cores, {system}, Python {platform.python_version()}"
 
 
 # ------------------------------------------------------------------------------------------------ CLI
