@@ -144,3 +144,53 @@ def test_report_checks_prompt_loss_files_before_the_library_diagnostics(tmp_path
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and str(bad) in err and "prompt_losses" in err
     assert not (tmp_path / "r").exists()
+
+
+def test_a_tag_names_the_memory_mode_variants_only():
+    a = evaluate_args(
+        "--policy", POLICY, "--library", LIBRARY, "--modes", "base", "stage", "mapvla",
+        "--prompts", "library", "random", "--perturbations", "none", "smudge", "--tag", "lr3e-4",
+    )  # fmt: skip
+    names = [v.name for v in _evaluate_variants(a)]
+    assert names == [
+        "base", "stage+lr3e-4", "stage+random+lr3e-4", "mapvla+lr3e-4", "mapvla+random+lr3e-4",
+        "base@smudge", "stage+lr3e-4@smudge", "stage+random+lr3e-4@smudge", "mapvla+lr3e-4@smudge",
+        "mapvla+random+lr3e-4@smudge",
+    ]  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "tag, modes, message",
+    [
+        ("a b", ["mapvla"], "letters, digits"),
+        ("x@y", ["mapvla"], "letters, digits"),
+        ("random", ["mapvla"], "reserved"),
+        ("action_std", ["mapvla"], "reserved"),
+        ("new", ["base"], "--modes base has none"),
+    ],
+)
+def test_a_bad_tag_is_refused(tag, modes, message):
+    a = evaluate_args("--policy", POLICY, "--library", LIBRARY, "--modes", *modes, "--tag", tag)
+    with pytest.raises(UserError, match=message):
+        _evaluate_variants(a)
+
+
+def test_a_tagged_library_is_its_own_variant_beside_mapvla(tmp_path):
+    """The folder refuses a second mapvla with another library; with --tag the other library is mapvla+TAG."""
+    import json
+
+    from mapvla.eval.runner import EvaluationError, _write_protocol, check_evaluation
+
+    proto, n_init = Protocol(tasks=(5,), trials=1, seeds=(7,)), [50] * 10
+    first = _evaluate_variants(evaluate_args("--policy", POLICY, "--library", LIBRARY, "--modes", "base", "mapvla"))
+    (tmp_path / "episodes.jsonl").write_text(json.dumps({"variant": "mapvla", "task": 5, "seed": 7, "trial": 0}) + "\n")
+    _write_protocol(tmp_path, first, proto)
+    policy16 = str(ROOT / "artifacts" / "pi0tiny-libero10x16" / "checkpoint")
+    lib16 = str(ROOT / "artifacts" / "memory-libero10x16")
+    again = _evaluate_variants(evaluate_args("--policy", policy16, "--library", lib16, "--modes", "mapvla"))
+    with pytest.raises(EvaluationError, match="variant 'mapvla' was evaluated there with another policy"):
+        check_evaluation(again, proto, tmp_path, init_states=n_init)
+    argv = ("--policy", policy16, "--library", lib16, "--modes", "mapvla", "--tag", "x")
+    tagged = _evaluate_variants(evaluate_args(*argv))
+    assert [v.name for v in tagged] == ["mapvla+x"] and tagged[0].library == lib16
+    check_evaluation(tagged, proto, tmp_path, init_states=n_init)

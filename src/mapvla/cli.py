@@ -102,14 +102,36 @@ def cmd_build_memory(a: argparse.Namespace) -> None:
     )
 
 
+def _check_tag(a: argparse.Namespace) -> str | None:
+    """``--tag``: a name suffix for the memory-mode variants (``mapvla+TAG``), so that another library or
+    policy is its own paired variant in a folder that already holds ``mapvla``."""
+    import re
+
+    from mapvla.online.augmented import NORMALIZE, PROMPTS
+
+    tag = getattr(a, "tag", None)
+    if tag is None:
+        return None
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", tag):
+        raise UserError(f"--tag {tag!r}: letters, digits, '_', '.' and '-' only (it becomes part of variant names)")
+    if tag in (*NORMALIZE, *PROMPTS):
+        raise UserError(f"--tag {tag!r}: reserved (a --normalize or --prompts setting of that name exists)")
+    if all(m == "base" for m in a.modes):
+        raise UserError("--tag names the memory-mode variants (mapvla+TAG); --modes base has none")
+    return tag
+
+
 def _evaluate_variants(a: argparse.Namespace) -> list:
     """The paired variants of ``mapvla evaluate``: every (perturbation, mode), and for the full method every
     ensemble distance option (a non-default one is a variant of its own, ``mapvla+action_std``)."""
     from mapvla.eval.runner import Variant
 
+    tag = _check_tag(a)
+
     def name(mode: str, norm: str, pert: str, prompts: str = "library") -> str:
         n = mode if norm == "none" else f"{mode}+{norm}"
         n = n if prompts == "library" else f"{n}+{prompts}"
+        n = n if tag is None or mode == "base" else f"{n}+{tag}"
         return n if pert == "none" else f"{n}@{pert}"
 
     if a.server is not None:  # the server holds the policy, its memory and its ensemble setting
@@ -434,6 +456,12 @@ def build_parser() -> argparse.ArgumentParser:
         choices=PROMPTS,
         help="prompts of the memory modes: library (the tuned ones) and/or random (a control: each prompt a random "
         "direction of the same norm per token); several give one paired variant each (e.g. mapvla+random)",
+    )
+    s.add_argument(
+        "--tag",
+        default=None,
+        help="suffix of the memory-mode variant names (mapvla+TAG, stage+TAG): another library or policy as its "
+        "own paired variant in a folder that already holds mapvla",
     )
     s.add_argument("--workers", type=int, default=2, help="parallel workers, one CPU thread each (0: in this process)")
     s.add_argument("--backend", choices=["process", "inline", "ray"], default="process", help="where workers run")

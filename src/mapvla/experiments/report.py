@@ -683,8 +683,9 @@ def write_report(
         if options:
             md += [
                 "Other settings of MAP-VLA (`+action_std`: the ensemble distance over the demos' action std; "
-                "`+random`: every prompt replaced by a random one of the same norm per token, a control), on the "
-                "same (task, init state, seed):",
+                "`+random`: every prompt replaced by a random one of the same norm per token, a control; any other "
+                "`+NAME`: `mapvla evaluate --tag NAME`, another library or policy, named in the folder's "
+                "`protocol.json`), on the same (task, init state, seed):",
                 "",
             ]
             # over the units every one of them ran (an option usually runs on a slice of the main pairs)
