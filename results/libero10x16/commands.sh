@@ -49,3 +49,11 @@ mapvla diagnose --library artifacts/memory-libero10x16 --policy artifacts/pi0tin
 # cores with a CI run): mapvla+random, paired with base and MAP-VLA in the report
 mapvla evaluate --policy $R/policy/checkpoint_best --library $R/memory --modes mapvla --prompts random \
   --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.trials 10 --protocol.seeds 7 --workers 2 --out $R/eval/main
+
+# The ablation on init states 0-9 (300 episodes: universal, task and stage prompt; 2 h 0 min on 2 workers,
+# 2026-12-21, AMD EPYC 2 cores, 24 GiB, about 2x slower per episode than the Xeon of the earlier blocks; nothing
+# else on the cores but a nice-19 pip install and a few minutes of targeted pytest runs). Base and MAP-VLA are the
+# main run's episodes on the same pairs. The chosen 10 of the 20 init states: the session's time.
+mapvla evaluate --policy $R/policy/checkpoint_best --library $R/memory --modes universal task stage \
+  --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.first_trial 0 --protocol.trials 10 --protocol.seeds 7 \
+  --workers 2 --out $R/eval/main
