@@ -5,7 +5,7 @@ gripper frames are described with."""
 from __future__ import annotations
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from mapvla.experts.geometry import (
@@ -138,14 +138,17 @@ def test_rotvec_matches_the_states_axis_angle(q):
     assert np.allclose(quat2axisangle(q), rotvec_of(quat_to_mat(q)), atol=1e-6)
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(rotvecs, angle, rotvecs, angle)
+# within 1e-5 of a half turn, where dividing the skew part by sin(angle) was off by 5e-5 (a half turn itself
+# needs no skip: either direction is the same rotation)
+@example(np.array([0.0, 0.4472136, -0.89442719]), 1e-05, np.array([0.61492995, 0.53806371, 0.57649683]), np.pi)
+@example(np.array([1.0, 0.0, 0.0]), 0.0, np.array([0.0, 0.6, 0.8]), np.pi)
 def test_rotation_error_turns_current_into_target(a1, t1, a2, t2):
     current = rot_axis(a1, t1) @ TOP_DOWN
     target = rot_axis(a2, t2) @ TOP_DOWN
     err = rotation_error(target, current)
-    if np.linalg.norm(err) > np.pi - 1e-4:
-        return  # a half turn: either direction is right, and the test's round-off dominates
+    assert np.linalg.norm(err) <= np.pi + 1e-12
     assert np.allclose(rotvec_to_mat(err) @ current, target, atol=1e-6)
 
 

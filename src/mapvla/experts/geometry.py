@@ -83,11 +83,20 @@ def rotvec_of(mat: Vec) -> Vec:
     v = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]])
     if angle < 1e-9:  # the skew part is 2 sin(angle) axis ~ 2 * rotvec
         return 0.5 * v
-    if np.pi - angle < 1e-6:  # half turn: the skew part vanishes; the axis is the dominant column of (m + I) / 2
-        b = (m + np.eye(3)) / 2.0
-        axis = b[:, int(np.argmax(np.diag(b)))]
-        return axis / np.linalg.norm(axis) * angle
-    return v / (2.0 * np.sin(angle)) * angle
+    if np.pi - angle >= 1e-3:  # sin(angle) >= 1e-3: the division keeps round-off under 1e-12
+        return v / (2.0 * np.sin(angle)) * angle
+    # Near a half turn the skew part 2 sin(angle) axis vanishes and dividing by sin(angle) amplifies its
+    # round-off (1e-4 relative within 1e-5 of a half turn). The symmetric part
+    # (m + m^T) / 2 = cos I + (1 - cos) axis axis^T keeps the axis well conditioned there (1 - cos ~ 2):
+    # its dominant column gives the axis up to sign, and the skew part only its sign. (Only this band
+    # changed: the experts' commands elsewhere, and so the recorded datasets, stay bit for bit.)
+    outer = ((m + m.T) / 2.0 - cos * np.eye(3)) / (1.0 - cos)
+    k = int(np.argmax(np.diag(outer)))
+    axis = outer[:, k] / np.sqrt(max(outer[k, k], 1e-300))
+    axis /= np.linalg.norm(axis)
+    if float(axis @ v) < 0.0:  # at an exact half turn v is zero and either sign is the same rotation
+        axis = -axis
+    return axis * angle
 
 
 def rotation_error(target: Vec, current: Vec) -> Vec:
