@@ -221,7 +221,7 @@ def test_main_result_by_block_of_init_states(tmp_path):
     assert "paired_main_by_block" not in write_report(tmp_path / "r1", {"main": tmp_path / "one"}, "pytest")
 
 
-def _prompt_losses(**stage):
+def _prompt_losses():
     rec = dict(
         base_loss=0.2243,
         prompted_loss=0.2270,
@@ -231,7 +231,6 @@ def _prompt_losses(**stage):
         prompts_evaluated=143,
         prompts_below_base=58,
     )
-    rec.update(stage)
     return {"prompt_losses": {"episodes": list(range(20)), "frames": 6626, "stage": rec, "dataset": "d/fresh"}}
 
 

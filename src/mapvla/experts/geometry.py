@@ -92,8 +92,7 @@ def rotvec_of(mat: Vec) -> Vec:
     # changed: the experts' commands elsewhere, and so the recorded datasets, stay bit for bit.)
     outer = ((m + m.T) / 2.0 - cos * np.eye(3)) / (1.0 - cos)
     k = int(np.argmax(np.diag(outer)))
-    axis = outer[:, k] / np.sqrt(max(outer[k, k], 1e-300))
-    axis /= np.linalg.norm(axis)
+    axis = outer[:, k] / np.linalg.norm(outer[:, k])  # its diagonal entry is >= 1/3: never zero
     if float(axis @ v) < 0.0:  # at an exact half turn v is zero and either sign is the same rotation
         axis = -axis
     return axis * angle
