@@ -187,6 +187,34 @@ def test_ensemble_option_variants_are_paired_with_base_and_mapvla(tmp_path):
     assert "(5/10)" not in opts and "| Base VLA | 100.0% (5/5)" in opts  # base over init states 0-4 only
 
 
+def test_tagged_stage_prompts_are_paired_with_base_stage_and_their_own_full_method(tmp_path):
+    """A rebuilt library run as ``stage+NAME`` / ``mapvla+NAME``: the ablation section pairs the tagged stage
+    prompt with the base, the committed library's stage prompt and the full method of its own library."""
+    eps = _episodes()
+    base = [e for e in eps if e["variant"] == "base"]
+    eps += [{**e, "variant": "stage+lr", "success": e["trial"] < 7} for e in base if e["trial"] < 8]
+    eps += [{**e, "variant": "mapvla+lr", "success": e["trial"] < 9} for e in base]
+    _write(tmp_path / "main", eps)
+    (tmp_path / "main" / "protocol.json").write_text(
+        json.dumps({"protocol": {"suite": "libero_10", "tasks": [0, 1], "trials": 10, "seeds": [7], "first_trial": 0}})
+    )
+    data = write_report(tmp_path / "report", {"main": tmp_path / "main"}, "pytest")
+    tag = data["paired_tagged_prompts"]
+    assert set(tag) == {"stage+lr vs base", "stage+lr vs stage", "mapvla+lr vs stage+lr"}
+    assert tag["stage+lr vs base"]["pairs"] == 16  # 2 tasks x the init states 0-7 it ran
+    assert tag["stage+lr vs base"]["difference"] == pytest.approx(2 / 8)  # 7/8 vs 5/8 per task
+    assert tag["stage+lr vs stage"]["difference"] == pytest.approx(1 / 8)  # 7/8 vs 6/8
+    assert tag["mapvla+lr vs stage+lr"]["difference"] == pytest.approx(1 / 8)  # 8/8 vs 7/8 on init states 0-7
+    ablation = (tmp_path / "report" / "report.md").read_text().split("## 2. Ablation")[1].split("## ")[0]
+    summary = ablation.split("Single-prompt variants of another library")[1]
+    assert "init states 0..7" in summary and "| stage+lr | 87.5% (14/16)" in summary
+    # a perturbed variant is not a tagged prompt
+    _write(tmp_path / "pert", [*eps, *({**e, "variant": "stage+lr@cold"} for e in base)])
+    assert set(write_report(tmp_path / "r2", {"main": tmp_path / "pert"}, "pytest")["paired_tagged_prompts"]) == set(
+        tag
+    )
+
+
 def test_perturbation_table_says_which_cameras_each_perturbation_changes(tmp_path):
     eps = [
         dict(e, variant=f"{e['variant']}@{p}")

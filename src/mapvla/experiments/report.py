@@ -142,6 +142,14 @@ def common_units(sec: Section, variants: list[str]) -> Section:
     return Section(sec.name, sec.protocol, summarize(eps), eps)
 
 
+def tagged_prompt_variants(sec: Section) -> list[str]:
+    """``universal+NAME``, ``task+NAME``, ``stage+NAME`` in the section, ordered by ablation rung then name
+    (perturbed variants, ``NAME@perturbation``, belong to the perturbation section)."""
+    rung = {m: i for i, m in enumerate(ABLATION)}
+    found = [v for v in sec.cells if "+" in v and "@" not in v and v.split("+", 1)[0] in ("universal", "task", "stage")]
+    return sorted(found, key=lambda v: (rung[v.split("+", 1)[0]], v))
+
+
 def _n_seeds(cells: dict[int, Cell]) -> int:
     return len({s for c in cells.values() for s in c.per_seed})
 
@@ -730,6 +738,27 @@ def write_report(
                 "task stage` on the same protocol adds them).",
                 "",
             ]
+        tagged = tagged_prompt_variants(sec)
+        if tagged:
+            md += [
+                "Single-prompt variants of another library (`mapvla evaluate --tag NAME`, named in the folder's "
+                "`protocol.json`), each against the base, the same mode of the committed library and the full "
+                "method of its own library, on the same (task, init state, seed):",
+                "",
+            ]
+            order = ["base"]
+            pairs = []
+            for v in tagged:
+                mode, name = v.split("+", 1)
+                order += [x for x in (mode, v, f"mapvla+{name}") if x not in order]
+                pairs += [("base", v), (mode, v), (v, f"mapvla+{name}")]
+            tag_sec = common_units(sec, order)
+            md += [_protocol_line(tag_sec), "", summary_table(tag_sec, order, ABLATION_LABELS), ""]
+            # each comparison over every pair its two variants ran (the summary above over the common ones)
+            tag_md, tag = paired_rows(sec, [p for p in pairs if p[0] in sec.cells and p[1] in sec.cells])
+            if tag_md:
+                md += [tag_md, ""]
+            data["paired_tagged_prompts"] = tag
         md = blocks.setdefault(6, [])
         md += ["## 6. Partial and complete success (two-part tasks)", "", _protocol_line(sec), ""]
         md += [
