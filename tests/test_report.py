@@ -185,6 +185,13 @@ def test_ensemble_option_variants_are_paired_with_base_and_mapvla(tmp_path):
     write_report(tmp_path / "r2", {"main": tmp_path / "slice"}, "pytest")
     opts = (tmp_path / "r2" / "report.md").read_text().split("Other settings of MAP-VLA")[1].split("| Comparison")[0]
     assert "(5/10)" not in opts and "| Base VLA | 100.0% (5/5)" in opts  # base over init states 0-4 only
+    # two options on different slices (0-4 and 0-9): a table each, neither shrunk to the other's slice
+    eps += [{**e, "variant": "mapvla+lr", "success": e["trial"] < 9} for e in eps if e["variant"] == "base"]
+    _write(tmp_path / "two", eps)
+    write_report(tmp_path / "r3", {"main": tmp_path / "two"}, "pytest")
+    opts = (tmp_path / "r3" / "report.md").read_text().split("Other settings of MAP-VLA")[1].split("| Comparison")[0]
+    assert "| mapvla+action_std | 100.0% (5/5)" in opts and "| mapvla+lr | 90.0% (9/10)" in opts
+    assert "| Base VLA | 100.0% (5/5)" in opts and "| Base VLA | 50.0% (5/10)" in opts
 
 
 def test_tagged_stage_prompts_are_paired_with_base_stage_and_their_own_full_method(tmp_path):

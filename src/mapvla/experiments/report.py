@@ -142,6 +142,15 @@ def common_units(sec: Section, variants: list[str]) -> Section:
     return Section(sec.name, sec.protocol, summarize(eps), eps)
 
 
+def option_groups(sec: Section, variants: list[str]) -> list[list[str]]:
+    """``variants`` grouped by the set of (task, init state, seed) each ran, in order of first appearance."""
+    groups: dict[frozenset, list[str]] = {}
+    for v in variants:
+        units = frozenset((e["task"], e["trial"], e["seed"]) for e in sec.episodes if e["variant"] == v)
+        groups.setdefault(units, []).append(v)
+    return list(groups.values())
+
+
 def tagged_prompt_variants(sec: Section) -> list[str]:
     """``universal+NAME``, ``task+NAME``, ``stage+NAME`` in the section, ordered by ablation rung then name
     (perturbed variants, ``NAME@perturbation``, belong to the perturbation section)."""
@@ -696,9 +705,12 @@ def write_report(
                 "`protocol.json`), on the same (task, init state, seed):",
                 "",
             ]
-            # over the units every one of them ran (an option usually runs on a slice of the main pairs)
-            opt_sec = common_units(sec, ["base", "mapvla", *options])
-            md += [_protocol_line(opt_sec), "", task_table(opt_sec, ["base", "mapvla", *options], ABLATION_LABELS), ""]
+            # an option usually runs on a slice of the main pairs, and options on different slices: one table per
+            # slice, each over the units that its options, the base and MAP-VLA all ran
+            for group in option_groups(sec, options):
+                opt_sec = common_units(sec, ["base", "mapvla", *group])
+                md += [_protocol_line(opt_sec), "", task_table(opt_sec, ["base", "mapvla", *group], ABLATION_LABELS)]
+                md += [""]
             opt_md, opt = paired_rows(
                 sec, [(b, v) for v in options for b in ("base", "mapvla") if b in sec.cells], ABLATION_LABELS
             )
