@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+from mapvla.eval.stats import pairs_for_power
 from mapvla.experiments.report import write_report
 
 
@@ -48,6 +49,12 @@ def test_one_seed_report_has_intervals_and_a_paired_difference_but_no_spread(tmp
     assert ab["universal vs base"]["difference"] == 0 and ab["universal vs base"]["mcnemar_p"] == 1.0
     assert ab["task vs universal"]["difference"] == pytest.approx(0.1) and ab["stage vs task"]["difference"] == 0
     assert ab["mapvla vs stage"]["difference"] == pytest.approx(0.2)
+    # what each comparison would need to be resolved at its discordant share (0% for universal vs base: none)
+    pw = data["ablation_power"]
+    assert "universal vs base" not in pw and pw["mapvla vs stage"]["discordant"] == pytest.approx(0.2)
+    assert pw["mapvla vs stage"]["pairs_observed"] == pairs_for_power(0.2, 0.2)
+    assert pw["task vs universal"]["pairs_step"] == pairs_for_power(0.1, 0.02) > 20
+    assert "pairs for 2 points" in md
     saved = json.loads((tmp_path / "report" / "experiment.json").read_text())
     assert saved["sections"]["main"]["variants"]["base"]["tasks"]["0"]["wilson_95"][0] == pytest.approx(
         0.2366, abs=1e-3

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mapvla.eval.stats import compare_variants, mcnemar_exact, paired_bootstrap, wilson
+from mapvla.eval.stats import compare_variants, mcnemar_exact, paired_bootstrap, pairs_for_power, wilson
 
 FAST = settings(max_examples=60, deadline=None)
 
@@ -55,6 +55,50 @@ def test_mcnemar_exact_matches_the_binomial_sum(b, c):
 
 def test_mcnemar_large_counts_do_not_overflow():
     assert 0 < mcnemar_exact(400, 500) < 0.01
+
+
+def _exact_mcnemar_power(n: int, q: float, d: float, alpha: float = 0.05) -> float:
+    """Brute force: P(exact McNemar p < alpha) over D ~ Bin(n, q) discordant pairs, better ~ Bin(D, (q + d) / 2q)."""
+    r = (q + d) / (2 * q)
+    total = 0.0
+    for D in range(n + 1):
+        p_d = math.comb(n, D) * q**D * (1 - q) ** (n - D)
+        if p_d < 1e-13:
+            continue
+        total += p_d * sum(
+            math.comb(D, b) * r**b * (1 - r) ** (D - b) for b in range(D + 1) if mcnemar_exact(b, D - b) < alpha
+        )
+    return total
+
+
+@pytest.mark.parametrize("q, d", [(0.25, 0.1), (0.3, 0.12), (0.2, 0.1), (0.4, 0.15), (0.5, 0.25)])
+def test_pairs_for_power_gives_the_exact_test_about_the_asked_power(q, d):
+    n = pairs_for_power(q, d)
+    assert 0.745 <= _exact_mcnemar_power(n, q, d) <= 0.82  # the exact test is a little conservative
+    assert _exact_mcnemar_power(n // 2, q, d) < 0.6  # and half as many pairs fall well short
+    assert pairs_for_power(q, -d) == n  # the sign of the difference does not matter
+
+
+@given(q=st.floats(0.05, 1.0), data=st.data())
+@FAST
+def test_pairs_for_power_shrinks_with_the_difference_and_grows_with_discordance(q, data):
+    d = data.draw(st.floats(0.01, q))
+    n = pairs_for_power(q, d)
+    assert n >= 1
+    if d / 2 >= 0.005:
+        assert pairs_for_power(q, d / 2) >= n
+    if q < 0.99 and d <= q:
+        assert pairs_for_power(min(1.0, q + 0.01), d) >= n
+    assert pairs_for_power(q, d, power=0.9) >= n
+
+
+def test_pairs_for_power_bad_input():
+    with pytest.raises(ValueError, match="discordant share"):
+        pairs_for_power(0.0, 0.1)
+    with pytest.raises(ValueError, match="difference"):
+        pairs_for_power(0.1, 0.2)  # a difference larger than the discordant share is impossible
+    with pytest.raises(ValueError, match="power"):
+        pairs_for_power(0.3, 0.1, power=1.0)
 
 
 def test_paired_bootstrap_contains_the_mean_and_shrinks_with_n():

@@ -9,7 +9,9 @@ so the comparison of two variants is a comparison of matched episodes. Three too
   pairs within each task (stratified), so every resample keeps the design's task mix;
 - :func:`mcnemar_exact` — the exact two-sided McNemar test on the discordant pairs (base fails and the
   variant succeeds, or the reverse): under "no difference" each discordant pair goes either way with
-  probability 1/2.
+  probability 1/2;
+- :func:`pairs_for_power` — how many pairs a paired design needs to see a given difference, at a given
+  share of discordant pairs (the planning side of the two above).
 
 :func:`compare_variants` pairs two variants' episode records by (task, init state, seed) and returns all
 of it; episodes without a partner are counted and left out.
@@ -23,7 +25,15 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-__all__ = ["wilson", "paired_bootstrap", "mcnemar_exact", "PairedComparison", "compare_variants", "pair_key"]
+__all__ = [
+    "wilson",
+    "paired_bootstrap",
+    "mcnemar_exact",
+    "pairs_for_power",
+    "PairedComparison",
+    "compare_variants",
+    "pair_key",
+]
 
 
 def wilson(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -92,6 +102,25 @@ def mcnemar_exact(b: int, c: int) -> float:
     m = max(logs)
     tail = math.exp(m) * sum(math.exp(x - m) for x in logs)
     return min(1.0, 2 * tail)
+
+
+def pairs_for_power(discordant: float, difference: float, *, alpha: float = 0.05, power: float = 0.8) -> int:
+    """Pairs needed for a two-sided paired test of level ``alpha`` to detect ``difference`` (variant minus
+    baseline success, as a fraction) with probability ``power``, when a share ``discordant`` of the pairs
+    disagree (better + worse over pairs).
+
+    Connor's normal approximation for McNemar's test (Biometrics 43, 1987):
+    ``n = (z_a sqrt(q) + z_b sqrt(q - d^2))^2 / d^2``. The exact test is slightly conservative: at this
+    ``n`` its power is a few points under ``power`` (0.76-0.78 for 0.8 in the tests' cases)."""
+    q, d = float(discordant), abs(float(difference))
+    if not 0 < q <= 1:
+        raise ValueError(f"pairs_for_power: discordant share must be in (0, 1], got {discordant}")
+    if not 0 < d <= q:
+        raise ValueError(f"pairs_for_power: need 0 < |difference| <= discordant share, got {difference} with {q}")
+    if not 0 < power < 1:
+        raise ValueError(f"pairs_for_power: power must be in (0, 1), got {power}")
+    za, zb = _z(1 - alpha), _z(2 * power - 1)  # two-sided level alpha; one-sided quantile for the power
+    return math.ceil((za * math.sqrt(q) + zb * math.sqrt(q - d * d)) ** 2 / (d * d))
 
 
 def pair_key(rec: Mapping) -> tuple[int, int, int]:

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from mapvla.eval.runner import Cell, read_episodes, summarize, variant_mean
-from mapvla.eval.stats import compare_variants, wilson
+from mapvla.eval.stats import compare_variants, pairs_for_power, wilson
 from mapvla.shared.errors import InputError
 from mapvla.shared.io import write_json
 from mapvla.shared.provenance import machine_description
@@ -149,6 +149,43 @@ def option_groups(sec: Section, variants: list[str]) -> list[list[str]]:
         units = frozenset((e["task"], e["trial"], e["seed"]) for e in sec.episodes if e["variant"] == v)
         groups.setdefault(units, []).append(v)
     return list(groups.values())
+
+
+def power_markdown(
+    comparisons: dict[str, dict], labels: dict[str, str] | None = None, step: float = 0.02
+) -> tuple[str, dict]:
+    """How many pairs each comparison would need (80% power, two-sided 5%) at its observed share of
+    discordant pairs: to see its observed difference, and to see a difference of ``step`` (the paper's
+    ablation rungs are 0.5-2.4 points apart). Says whether a ladder that does not climb could have."""
+    labels = labels or {}
+    rows = [
+        "| Comparison | pairs | discordant | observed | pairs for the observed difference "
+        f"| pairs for {100 * step:.0f} points |",
+        "|---|---|---|---|---|---|",
+    ]
+    out = {}
+    for name, c in comparisons.items():
+        q = (c["improved"] + c["worsened"]) / c["pairs"] if c["pairs"] else 0.0
+        if q == 0:
+            continue
+        d = c["difference"]
+        seen = pairs_for_power(q, d) if 0 < abs(d) <= q else None
+        rung = pairs_for_power(q, step) if step <= q else None
+        out[name] = {"pairs": c["pairs"], "discordant": q, "difference": d, "pairs_observed": seen, "pairs_step": rung}
+        var, base = name.split(" vs ")
+        rows.append(
+            f"| {labels.get(var, var)} vs {labels.get(base, base)} | {c['pairs']} | {100 * q:.0f}% | "
+            f"{100 * d:+.1f} pts | {seen if seen is not None else '–'} | {rung if rung is not None else '–'} |"
+        )
+    if not out:
+        return "", out
+    note = (
+        "*Power: pairs a paired comparison needs to detect a difference with 80% probability at two-sided 5%, "
+        "at the discordant share it showed (better + worse over pairs); Connor's normal approximation to "
+        "McNemar's test (`mapvla.eval.stats.pairs_for_power`). A step whose pairs run above the pairs it had "
+        "is unresolved by design, not evidence of no difference.*"
+    )
+    return "\n".join(rows) + "\n\n" + note, out
 
 
 def tagged_prompt_variants(sec: Section) -> list[str]:
@@ -741,6 +778,10 @@ def write_report(
             if ab_md:
                 md += [ab_md, ""]
             data["paired_ablation"] = ab
+            pw_md, pw = power_markdown(ab, ABLATION_LABELS)
+            if pw_md:
+                md += [pw_md, ""]
+            data["ablation_power"] = pw
             md += [task_table(ab_sec, present, ABLATION_LABELS), ""]
             plot_summary(ab_sec, present, out / "ablation.png", ABLATION_LABELS, "ablation")
             md += ["![ablation](ablation.png)", ""]
