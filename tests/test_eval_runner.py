@@ -25,12 +25,13 @@ from mapvla.eval.runner import (
     variant_mean,
 )
 from mapvla.shared.errors import InputError
+from mapvla.shared.provenance import machine_description
 
 ROOT = Path(__file__).resolve().parents[1]
 POLICY = str(ROOT / "artifacts" / "pi0tiny-libero10" / "checkpoint")
 LIBRARY = str(ROOT / "artifacts" / "memory-libero10")
 COUNTS = (50,) * 10  # init states per task of libero_10
-TIMING = {"time", "wall_s", "retrieval_ms", "policy_ms"}
+TIMING = {"time", "wall_s", "retrieval_ms", "policy_ms", "load1"}  # where and when, not what
 
 BASE = Variant("base", POLICY, "base")
 MAPVLA = Variant("mapvla", POLICY, "mapvla", LIBRARY)
@@ -207,6 +208,7 @@ def test_evaluate_checks_first_runs_and_resumes_in_libero(tmp_path):
     mem = next(e for e in eps if e["variant"] == "mapvla")
     assert len(mem["d_mem_dims"]) == 2 and all(len(d) == 7 for d in mem["d_mem_dims"] + mem["d_base_dims"])
     assert sum(mem["d_mem_dims"][0]) == pytest.approx(mem["d_mem"][0])
+    assert all(e["machine"] == machine_description() and e["load1"] >= 0 for e in eps)
     again = evaluate([BASE, MAPVLA], proto, out, workers=0, progress=False)
     assert len(again) == 2 and len(read_episodes(out / EPISODES)) == 2
     stored = json.loads((out / "protocol.json").read_text())

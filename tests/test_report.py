@@ -7,7 +7,7 @@ import json
 import pytest
 
 from mapvla.eval.stats import pairs_for_power
-from mapvla.experiments.report import write_report
+from mapvla.experiments.report import dual_pass_ratio, latency_stats, write_report
 
 
 def _write(folder, records):
@@ -308,3 +308,32 @@ def test_a_bad_prompt_losses_file_is_named_in_one_line(tmp_path, content, messag
     with pytest.raises(InputError, match=message) as e:
         load_prompt_losses(f)
     assert str(f) in str(e.value) and "\n" not in str(e.value)
+
+
+def _timed(variant, machine, policy_ms, load=None):
+    rec = dict(variant=variant, task=0, seed=7, trial=0, success=True, partial=True, policy_ms=policy_ms)
+    rec["retrieval_ms"] = [0.5] * len(policy_ms) if variant == "mapvla" else []
+    if machine is not None:
+        rec.update(machine=machine, load1=load)
+    return rec
+
+
+def test_latency_says_where_each_variant_ran_and_compares_only_one_machine(tmp_path):
+    same = [_timed("base", "cpu A", [10.0, 20.0, 30.0], 1.0), _timed("mapvla", "cpu A", [26.0, 13.0, 39.0], 3.0)]
+    lat = latency_stats(same)
+    assert lat["base"]["machines"] == ["cpu A"] and lat["mapvla"]["load1_median"] == 3.0
+    assert dual_pass_ratio(lat) == (pytest.approx(1.3), "")
+    # records older than the field count as the run's one machine, and say so
+    old = latency_stats([_timed("base", None, [10.0]), _timed("mapvla", None, [12.0])])
+    assert old["base"]["machines"] == ["unrecorded"] and old["base"]["load1_median"] is None
+    assert dual_pass_ratio(old)[0] == pytest.approx(1.2)
+    mixed = [_timed("base", "cpu A", [10.0], 1.0), _timed("mapvla", "cpu B", [12.0], 1.0)]
+    ratio, why = dual_pass_ratio(latency_stats(mixed))
+    assert ratio is None and "different machines (cpu A; cpu B)" in why
+    split = [_timed("base", "cpu A", [10.0]), _timed("base", "cpu B", [30.0]), _timed("mapvla", "cpu A", [12.0])]
+    assert dual_pass_ratio(latency_stats(split))[0] is None
+    _write(tmp_path / "main", mixed)
+    data = write_report(tmp_path / "report", {"main": tmp_path / "main"}, "pytest")
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert "| cpu A | 1.0 |" in md and "No dual-pass ratio: base and MAP-VLA episodes ran on different machines" in md
+    assert "dual_pass_ratio" not in json.dumps(data)

@@ -34,6 +34,7 @@ import numpy as np
 from mapvla.jobs.runner import read_jsonl
 from mapvla.shared.errors import InputError
 from mapvla.shared.io import write_json
+from mapvla.shared.provenance import machine_description
 
 __all__ = [
     "Cell",
@@ -415,6 +416,8 @@ class EvalWorker:
         self.policies: dict[str, object] = {}
         self.libraries: dict[str, object] = {}
         self.remote: dict[str, object] = {}
+        # where the episodes ran: per-query timings compare only between records of one machine and load
+        self.machine = machine_description()
 
     def _env(self, task: int):
         from mapvla.envs.libero.env import LiberoConfig, LiberoEnv
@@ -491,6 +494,8 @@ class EvalWorker:
             agent.end_episode(res.success)  # the server frees the episode's state now
         rec = {"variant": unit.variant, "task": unit.task, "seed": unit.seed, "trial": unit.trial, "time": time.time()}
         rec.update(res.to_dict())
+        rec["machine"] = self.machine
+        rec["load1"] = os.getloadavg()[0]
         return rec
 
     def close(self) -> None:

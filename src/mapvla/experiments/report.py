@@ -285,13 +285,21 @@ def paired_rows(sec: Section, pairs: list[tuple[str, str]], labels: dict[str, st
     return ("\n".join(rows) + "\n\n" + note) if out else "", out
 
 
+UNRECORDED = "unrecorded"
+
+
 def latency_stats(episodes: list[dict]) -> dict:
+    """Per variant: query count, retrieval and policy time (median, p99), the machines its episodes ran on
+    (``unrecorded`` for records older than the field) and the median 1-minute load average at episode end."""
     out = {}
-    by: dict[str, dict[str, list[float]]] = {}
+    by: dict[str, dict[str, list]] = {}
     for e in episodes:
-        d = by.setdefault(e["variant"], {"retrieval": [], "policy": []})
+        d = by.setdefault(e["variant"], {"retrieval": [], "policy": [], "machines": set(), "load": []})
         d["retrieval"] += e.get("retrieval_ms", [])
         d["policy"] += e.get("policy_ms", [])
+        d["machines"].add(e.get("machine") or UNRECORDED)
+        if e.get("load1") is not None:
+            d["load"].append(float(e["load1"]))
     for v, d in by.items():
         r, p = np.asarray(d["retrieval"]), np.asarray(d["policy"])
         out[v] = {
@@ -300,8 +308,21 @@ def latency_stats(episodes: list[dict]) -> dict:
             "retrieval_ms_p99": float(np.percentile(r, 99)) if len(r) else None,
             "policy_ms_median": float(np.median(p)) if len(p) else None,
             "policy_ms_p99": float(np.percentile(p, 99)) if len(p) else None,
+            "machines": sorted(d["machines"]),
+            "load1_median": float(np.median(d["load"])) if d["load"] else None,
         }
     return out
+
+
+def dual_pass_ratio(lat: dict) -> tuple[float | None, str]:
+    """MAP-VLA's median policy time over the base's, and why there is none: timings of episodes that ran on
+    different machines do not compare (records without a machine are taken as the run's one machine)."""
+    if "base" not in lat or "mapvla" not in lat or not lat["base"]["policy_ms_median"]:
+        return None, "no base and MAP-VLA timings"
+    mb, mm = lat["base"]["machines"], lat["mapvla"]["machines"]
+    if mb != mm or len(mb) > 1:
+        return None, f"base and MAP-VLA episodes ran on different machines ({'; '.join(sorted(set(mb) | set(mm)))})"
+    return lat["mapvla"]["policy_ms_median"] / lat["base"]["policy_ms_median"], ""
 
 
 def alpha_stats(episodes: list[dict], variant: str = "mapvla") -> dict:
@@ -823,8 +844,9 @@ def write_report(
         md = blocks.setdefault(5, [])
         md += ["## 5. Latency inside rollouts", "", _protocol_line(sec), ""]
         md += [
-            "| Variant | queries | retrieval median (ms) | retrieval p99 (ms) | policy median (ms) | policy p99 (ms) |",
-            "|---|---|---|---|---|---|",
+            "| Variant | queries | retrieval median (ms) | retrieval p99 (ms) | policy median (ms) | policy p99 (ms) "
+            "| machine | load (median) |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for v in ABLATION:
             if v in lat and lat[v]["queries"]:
@@ -835,15 +857,27 @@ def write_report(
                     s["policy_ms_median"],
                     s["policy_ms_p99"],
                 ]
-                md.append(f"| {ABLATION_LABELS[v]} | {s['queries']} | " + " | ".join(f"{x:.2f}" for x in f) + " |")
-        if "base" in lat and "mapvla" in lat and lat["base"]["policy_ms_median"]:
-            ratio = lat["mapvla"]["policy_ms_median"] / lat["base"]["policy_ms_median"]
+                load = "–" if s["load1_median"] is None else f"{s['load1_median']:.1f}"
+                md.append(
+                    f"| {ABLATION_LABELS[v]} | {s['queries']} | "
+                    + " | ".join("–" if x is None else f"{x:.2f}" for x in f)
+                    + f" | {'; '.join(s['machines'])} | {load} |"
+                )
+        md += [
+            "",
+            "*Timings compare only between rows run on one machine under one load (the machine and the 1-minute "
+            "load average at episode end, where the records carry them; older records: unrecorded).*",
+        ]
+        ratio, why = dual_pass_ratio(lat)
+        if ratio is not None:
             md += [
                 "",
                 f"Dual pass (MAP-VLA) / single pass (base), median policy time per query: **{ratio:.2f}x** "
                 "(both passes in one batched call; single-threaded worker processes).",
             ]
             data["dual_pass_ratio"] = ratio
+        elif "base" in lat and "mapvla" in lat:
+            md += ["", f"No dual-pass ratio: {why}."]
         md += [""]
         al = alpha_stats(sec.episodes)
         jumps = {v: stage_jump_stats(sec.episodes, v) for v in ("stage", "mapvla")}
