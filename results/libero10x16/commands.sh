@@ -57,3 +57,17 @@ mapvla evaluate --policy $R/policy/checkpoint_best --library $R/memory --modes m
 mapvla evaluate --policy $R/policy/checkpoint_best --library $R/memory --modes universal task stage \
   --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.first_trial 0 --protocol.trials 10 --protocol.seeds 7 \
   --workers 2 --out $R/eval/main
+
+# The ablation and the random-prompt control on init states 10-19 (2026-12-22; AMD EPYC 2 cores, 24 GiB, no GPU;
+# each mode its own request into the same folder: stage 31 min, task 28 min, universal 29 min, random control
+# RANDOM_MIN min on 2 workers, nice 5; a nice-19 pip install of a second environment shared the cores for the first
+# 95 min, and a few minutes of targeted pytest and one report run). With the 0-9 block above: 200 pairs per variant.
+for m in stage task universal; do
+  mapvla evaluate --policy $R/policy/checkpoint_best --library $R/memory --modes $m \
+    --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.first_trial 10 --protocol.trials 10 --protocol.seeds 7 \
+    --workers 2 --out $R/eval/main
+done
+mapvla evaluate --policy $R/policy/checkpoint_best --library $R/memory --modes mapvla --prompts random \
+  --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.first_trial 10 --protocol.trials 10 --protocol.seeds 7 \
+  --workers 2 --out $R/eval/main
+# then the report as above (section 2 pairs every variant on the init states it shares with the base and MAP-VLA)
