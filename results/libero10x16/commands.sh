@@ -60,7 +60,7 @@ mapvla evaluate --policy $R/policy/checkpoint_best --library $R/memory --modes u
 
 # The ablation and the random-prompt control on init states 10-19 (2026-12-22; AMD EPYC 2 cores, 24 GiB, no GPU;
 # each mode its own request into the same folder: stage 31 min, task 28 min, universal 29 min, random control
-# RANDOM_MIN min on 2 workers, nice 5; a nice-19 pip install of a second environment shared the cores for the first
+# 33 min on 2 workers, nice 5; a nice-19 pip install of a second environment shared the cores for the first
 # 95 min, and a few minutes of targeted pytest and one report run). With the 0-9 block above: 200 pairs per variant.
 for m in stage task universal; do
   mapvla evaluate --policy $R/policy/checkpoint_best --library $R/memory --modes $m \
