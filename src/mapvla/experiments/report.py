@@ -315,10 +315,11 @@ def latency_stats(episodes: list[dict]) -> dict:
 
 
 def dual_pass_ratio(lat: dict) -> tuple[float | None, str]:
-    """MAP-VLA's median policy time over the base's, and why there is none: timings of episodes that ran on
-    different machines do not compare (records without a machine are taken as the run's one machine)."""
+    """MAP-VLA's median policy time over the base's, and why there is none where both have timings: episodes
+    that ran on different machines do not compare (records without a machine are taken as the run's one
+    machine). Without base and MAP-VLA timings there is nothing to say: ``(None, "")``."""
     if "base" not in lat or "mapvla" not in lat or not lat["base"]["policy_ms_median"]:
-        return None, "no base and MAP-VLA timings"
+        return None, ""
     mb, mm = lat["base"]["machines"], lat["mapvla"]["machines"]
     if mb != mm or len(mb) > 1:
         return None, f"base and MAP-VLA episodes ran on different machines ({'; '.join(sorted(set(mb) | set(mm)))})"
@@ -876,7 +877,7 @@ def write_report(
                 "(both passes in one batched call; single-threaded worker processes).",
             ]
             data["dual_pass_ratio"] = ratio
-        elif "base" in lat and "mapvla" in lat:
+        elif why:
             md += ["", f"No dual-pass ratio: {why}."]
         md += [""]
         al = alpha_stats(sec.episodes)
