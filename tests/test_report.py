@@ -89,6 +89,22 @@ def test_no_ablation_variant_says_so_instead_of_repeating_the_main_table(tmp_pat
     assert "paired_ablation" not in data and not (tmp_path / "report" / "ablation.png").exists()
 
 
+def test_sections_keep_their_numbers_and_a_missing_one_says_what_makes_it(tmp_path):
+    _write(tmp_path / "main", _episodes())
+    write_report(tmp_path / "report", {"main": tmp_path / "main"}, "pytest")
+    md = (tmp_path / "report" / "report.md").read_text()
+    heads = [line.split(".")[0] for line in md.splitlines() if line.startswith("## ")]
+    assert heads == [f"## {k}" for k in range(1, 8)]  # in order, none skipped
+    assert "Not in this report: no perturbation folder" in md.split("## 3.")[1].split("## ")[0]
+    assert "`mapvla report --fewshot FOLDER`" in md.split("## 4.")[1].split("## ")[0]
+    # with the folder given the section is the real one
+    pert = [dict(e, variant=f"{e['variant']}@cold") for e in _episodes() if e["variant"] in ("base", "mapvla")]
+    _write(tmp_path / "pert", pert)
+    write_report(tmp_path / "r2", {"main": tmp_path / "main", "perturbations": tmp_path / "pert"}, "pytest")
+    md = (tmp_path / "r2" / "report.md").read_text()
+    assert "no perturbation folder" not in md and "| cold |" in md and "no few-shot folder" in md
+
+
 def test_several_seeds_show_the_spread_across_seeds(tmp_path):
     eps = _episodes(seeds=(7, 8))
     for e in eps:  # seed 8: the base wins one more per task

@@ -715,6 +715,23 @@ def prompt_losses_markdown(runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
+#: the sections that need their own evaluation folder: number, title, what makes them
+MISSING_SECTIONS = (
+    (
+        3,
+        "Visual perturbations",
+        "no perturbation folder was given (`mapvla evaluate --modes base mapvla --perturbations NAME ...` into a "
+        "folder, then `mapvla report --perturbations FOLDER`).",
+    ),
+    (
+        4,
+        "Few-shot",
+        "no few-shot folder was given (`mapvla train` and `mapvla build-memory` with `--demos-per-task N`, "
+        "evaluated into a folder, then `mapvla report --fewshot FOLDER`; `mapvla run` does all of it).",
+    ),
+)
+
+
 def write_report(
     out_dir: str | os.PathLike,
     sections: dict[str, str | os.PathLike],
@@ -983,6 +1000,12 @@ def write_report(
                 f"- [{v['file']}]({v['file']}): task {v['task']}, trial {v['trial']}, {outcome}, {v['steps']} steps"
             )
         blocks.setdefault(7, ["## 7. Diagnostics", ""]).extend(lines + [""])
+    # the numbers stay those of a full report (the docs cite them); a section without its folder says what
+    # makes it instead of leaving a gap in the numbering
+    if "main" in loaded:
+        for k, title, how in MISSING_SECTIONS:
+            if k not in blocks:
+                blocks[k] = [f"## {k}. {title}", "", f"Not in this report: {how}", ""]
     for k in sorted(blocks):
         head += blocks[k]
     (out / "report.md").write_text("\n".join(head) + "\n", encoding="utf-8")
