@@ -31,6 +31,7 @@ KEEP = (
     "code_version",
     "date",
     "machine",
+    "software",
     "attempts",
     "attempt_success_rate",
     "checksum_sha256",
@@ -109,9 +110,15 @@ def main(argv: list[str] | None = None) -> int:
         write_json(a.manifest, got)
         print(f"{a.manifest}: {len(got['episodes'])} episodes, {len(got['files'])} files")
         return 0
-    diffs = compare(json.loads(a.manifest.read_text()), got)
+    want = json.loads(a.manifest.read_text())
+    diffs = compare(want, got)
     for d in diffs:
         print(d)
+    if diffs:
+        # the same command and seeds on another CPU or another mujoco build can drift: say where each side ran
+        for side, m in (("manifest", want), ("folder", got)):
+            c = m.get("collection", {})
+            print(f"{side}: collected on {c.get('machine', 'unrecorded')}; software {c.get('software', 'unrecorded')}")
     print(f"{a.dataset}: {'identical to' if not diffs else f'{len(diffs)} differences from'} {a.manifest}")
     return 1 if diffs else 0
 

@@ -151,9 +151,10 @@ def test_collect_keeps_successes_and_records_failures(tmp_path):
     assert manifest["checksum_sha256"] == dataset_checksum(tmp_path / "ds")
     assert manifest["size"]["episodes"] == 6 and manifest["size"]["bytes_per_frame"] > 0
     assert manifest["psnr_db"]["agentview"]["episodes"] == 6
-    for key in ("command", "code_version", "date", "machine", "timing", "seed_rule"):
+    for key in ("command", "code_version", "date", "machine", "software", "timing", "seed_rule"):
         assert key in manifest
     assert json.loads((tmp_path / "ds" / MANIFEST).read_text())["checksum_sha256"] == manifest["checksum_sha256"]
+    assert manifest["software"]["mujoco"] != "absent" and manifest["runs"][-1]["software"] == manifest["software"]
 
 
 def test_rerun_skips_finished_attempts_and_extends(tmp_path):

@@ -35,4 +35,7 @@ def test_manifest_verifies_a_copy_and_locates_a_change(tmp_path, capsys):
     f.write_bytes(bytes(b))
     capsys.readouterr()
     assert mod.main([str(data), str(man), "--verify"]) == 1
-    assert str(f.relative_to(data)) in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert str(f.relative_to(data)) in out
+    # where each side was collected, to tell a CPU or software drift from a changed collection
+    assert "manifest: collected on " in out and "folder: collected on " in out and "software unrecorded" in out

@@ -25,7 +25,7 @@ from mapvla.eval.runner import (
     variant_mean,
 )
 from mapvla.shared.errors import InputError
-from mapvla.shared.provenance import machine_description
+from mapvla.shared.provenance import machine_description, software_versions
 
 ROOT = Path(__file__).resolve().parents[1]
 POLICY = str(ROOT / "artifacts" / "pi0tiny-libero10" / "checkpoint")
@@ -209,6 +209,7 @@ def test_evaluate_checks_first_runs_and_resumes_in_libero(tmp_path):
     assert len(mem["d_mem_dims"]) == 2 and all(len(d) == 7 for d in mem["d_mem_dims"] + mem["d_base_dims"])
     assert sum(mem["d_mem_dims"][0]) == pytest.approx(mem["d_mem"][0])
     assert all(e["machine"] == machine_description() and e["load1"] >= 0 for e in eps)
+    assert all(e["software"] == software_versions() and e["software"]["mujoco"] != "absent" for e in eps)
     again = evaluate([BASE, MAPVLA], proto, out, workers=0, progress=False)
     assert len(again) == 2 and len(read_episodes(out / EPISODES)) == 2
     stored = json.loads((out / "protocol.json").read_text())

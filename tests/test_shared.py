@@ -98,3 +98,17 @@ def test_run_state_round_trip_restores_optimizer_and_rng(tmp_path):
     check_meta(tmp_path, info, {"hash": "h"}, ["hash"], "use another folder")
     with pytest.raises(RunStateError, match="different hash .*use another folder"):
         check_meta(tmp_path, info, {"hash": "other"}, ["hash"], "use another folder")
+
+
+def test_software_versions_name_the_installed_builds_without_importing_them():
+    import importlib.metadata
+    import sys
+
+    from mapvla.shared.provenance import SOFTWARE, software_versions
+
+    was_imported = "robosuite" in sys.modules
+    v = software_versions()
+    assert set(v) == {"python", *SOFTWARE}
+    assert v["numpy"] == np.__version__ and v["torch"] == torch.__version__
+    assert v["mujoco"] == importlib.metadata.version("mujoco")
+    assert ("robosuite" in sys.modules) == was_imported  # read from metadata, nothing imported

@@ -34,7 +34,7 @@ import numpy as np
 from mapvla.jobs.runner import read_jsonl
 from mapvla.shared.errors import InputError
 from mapvla.shared.io import write_json
-from mapvla.shared.provenance import machine_description
+from mapvla.shared.provenance import machine_description, software_versions
 
 __all__ = [
     "Cell",
@@ -418,6 +418,8 @@ class EvalWorker:
         self.remote: dict[str, object] = {}
         # where the episodes ran: per-query timings compare only between records of one machine and load
         self.machine = machine_description()
+        # and with what: the same episode on another CPU or another mujoco / torch build can drift apart
+        self.software = software_versions()
 
     def _env(self, task: int):
         from mapvla.envs.libero.env import LiberoConfig, LiberoEnv
@@ -495,6 +497,7 @@ class EvalWorker:
         rec = {"variant": unit.variant, "task": unit.task, "seed": unit.seed, "trial": unit.trial, "time": time.time()}
         rec.update(res.to_dict())
         rec["machine"] = self.machine
+        rec["software"] = self.software
         rec["load1"] = os.getloadavg()[0]
         return rec
 

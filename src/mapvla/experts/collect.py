@@ -52,7 +52,7 @@ from mapvla.data.lerobot import (
 from mapvla.envs.base import CAMERAS
 from mapvla.shared.errors import InputError
 from mapvla.shared.io import write_json
-from mapvla.shared.provenance import code_version, machine_description
+from mapvla.shared.provenance import code_version, machine_description, software_versions
 
 STAGING = "mapvla/staging"
 MANIFEST = "mapvla/manifest.json"
@@ -745,6 +745,7 @@ def _manifest(out, saved, episodes, records, new_records, summary, config, wall_
         "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "code_version": code_version(),
         "machine": machine_description(),
+        "software": software_versions(),
         "workers": config.workers if config else None,
         "tasks": list(config.tasks) if config else None,
         "new_attempts": len(new_records),
@@ -762,6 +763,7 @@ def _manifest(out, saved, episodes, records, new_records, summary, config, wall_
         "code_version": run["code_version"],
         "date": run["date"],
         "machine": run["machine"],
+        "software": run["software"],
         "tasks": tasks,
         "attempts": len(records),
         "attempt_success_rate": round(sum(1 for r in records if r.get("success")) / len(records), 4)

@@ -1,14 +1,16 @@
-"""Where a result was made: the machine and the code version, as results files and benchmarks record them."""
+"""Where a result was made: the machine, the code version and the numerical software, as results files and
+benchmarks record them."""
 
 from __future__ import annotations
 
+import importlib.metadata
 import os
 import platform
 import subprocess
 import sys
 from pathlib import Path
 
-__all__ = ["machine_description", "code_version"]
+__all__ = ["machine_description", "code_version", "software_versions"]
 
 
 def _accelerator() -> str:
@@ -56,3 +58,21 @@ def code_version(root: str | os.PathLike | None = None) -> str:
         return head + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+#: the distributions whose arithmetic reaches a result: simulation (mujoco, robosuite), policy (torch, numpy),
+#: stored frames (av, opencv). A rollout or a collected episode that differs between two machines is told apart
+#: as "other software" or "same software, other CPU" only if both are recorded.
+SOFTWARE = ("numpy", "torch", "mujoco", "robosuite", "av", "opencv-python", "safetensors")
+
+
+def software_versions() -> dict[str, str]:
+    """Python and the installed versions of :data:`SOFTWARE` (``absent`` for one not installed), read from the
+    package metadata: nothing is imported."""
+    out = {"python": platform.python_version()}
+    for name in SOFTWARE:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = "absent"
+    return out
