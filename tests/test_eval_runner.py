@@ -205,6 +205,11 @@ def test_evaluate_checks_first_runs_and_resumes_in_libero(tmp_path):
     eps = evaluate([BASE, MAPVLA], proto, out, workers=0, progress=False)
     assert sorted((e["variant"], e["trial"], e["steps"]) for e in eps) == [("base", 3, 10), ("mapvla", 3, 10)]
     assert all(e["queries"] == 2 for e in eps)  # replan 5: queries at steps 0 and 5
+    assert all(len(e["chunk_sum"]) == 2 and all(np.isfinite(e["chunk_sum"])) for e in eps)
+    # the base and the full method ran the same first observation with the same noise: their chunks differ
+    # only by what memory added
+    base, full = sorted(eps, key=lambda e: e["variant"])
+    assert base["chunk_sum"][0] != full["chunk_sum"][0]
     mem = next(e for e in eps if e["variant"] == "mapvla")
     assert len(mem["d_mem_dims"]) == 2 and all(len(d) == 7 for d in mem["d_mem_dims"] + mem["d_base_dims"])
     assert sum(mem["d_mem_dims"][0]) == pytest.approx(mem["d_mem"][0])

@@ -14,8 +14,9 @@ from dataclasses import dataclass
 __all__ = ["PER_QUERY", "EpisodeDrift", "compare_episodes", "drift_summary"]
 
 #: per-query fields of an episode record, in the order the online step computes them: retrieval (from the robot
-#: state: the simulation), then the policy's chunks and the ensemble
-PER_QUERY = ("retrieval_distance", "stages", "d_mem", "d_base", "alphas")
+#: state: the simulation), then the policy's chunks, the ensemble and the returned chunk's sum (every variant
+#: logs the last; older records lack it)
+PER_QUERY = ("retrieval_distance", "stages", "d_mem", "d_base", "alphas", "chunk_sum")
 OUTCOME = ("success", "steps", "partial", "queries")
 
 

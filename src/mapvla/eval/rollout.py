@@ -37,6 +37,9 @@ class EpisodeResult:
     retrieval_distance: list[float] = field(default_factory=list)
     retrieval_ms: list[float] = field(default_factory=list)
     policy_ms: list[float] = field(default_factory=list)
+    # per query, every variant: the sum of the returned chunk, a fingerprint of what the policy did that lets two
+    # runs of the same episode be compared query by query (mapvla.eval.drift), the base's included
+    chunk_sum: list[float] = field(default_factory=list)
     true_stages: list[int] = field(default_factory=list)  # unused by rollouts; filled by diagnostics
     error: str | None = None
     wall_s: float = 0.0
@@ -73,6 +76,7 @@ def run_episode(
             if not queue:
                 chunk = agent.act(obs)
                 queue = list(chunk[: max(1, replan)])
+                res.chunk_sum.append(float(np.asarray(chunk, dtype=np.float64).sum()))
                 info = agent.last_info
                 res.queries += 1
                 if "stage" in info:

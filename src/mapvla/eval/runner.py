@@ -416,8 +416,10 @@ class EvalWorker:
         self.policies: dict[str, object] = {}
         self.libraries: dict[str, object] = {}
         self.remote: dict[str, object] = {}
-        # where the episodes ran: per-query timings compare only between records of one machine and load
-        self.machine = machine_description()
+        # where the episodes ran: per-query timings compare only between records of one machine and load. Read
+        # at the first episode, once the policy is loaded: the line names the GPU only if torch is imported, and
+        # it must not depend on whether this process had imported it before (inline vs worker processes)
+        self.machine: str | None = None
         # and with what: the same episode on another CPU or another mujoco / torch build can drift apart
         self.software = software_versions()
 
@@ -481,6 +483,8 @@ class EvalWorker:
         # episodes this worker ran before
         env.perturbation = get_perturbation(v.perturbation)
         agent, needs_task = self._agent(v)
+        if self.machine is None:
+            self.machine = machine_description()
         p = self.job.protocol
         res = run_episode(
             env,
