@@ -157,6 +157,20 @@ def test_collect_keeps_successes_and_records_failures(tmp_path):
     assert manifest["software"]["mujoco"] != "absent" and manifest["runs"][-1]["software"] == manifest["software"]
 
 
+def test_manifest_names_the_code_the_run_started_with(tmp_path, monkeypatch):
+    # a collection takes hours; commits landing meanwhile must not relabel the code that ran
+    import mapvla.experts.collect as collect_module
+
+    # the checkout moves on once the first attempt has run (inline workers: the attempts run in this process)
+    monkeypatch.setattr(
+        collect_module, "code_version", lambda: "committed-later" if FakeBackend.calls else "started-with"
+    )
+    manifest = collect(config(tmp_path / "ds", tasks=(0,), demos_per_task=1))
+    assert manifest["code_version"] == manifest["runs"][-1]["code_version"] == "started-with"
+    # assembling alone reads the version then: nothing ran
+    assert assemble(tmp_path / "ds")["runs"][-1]["code_version"] == "committed-later"
+
+
 def test_rerun_skips_finished_attempts_and_extends(tmp_path):
     out = tmp_path / "ds"
     first = collect(config(out))

@@ -490,6 +490,8 @@ def collect(config: CollectConfig) -> dict:
     if config.ray_address is not None and config.backend != "ray":
         raise CollectError(f"ray_address {config.ray_address!r} needs backend 'ray' (backend is {config.backend!r})")
     t_start = time.time()
+    # read before any work: the run's code is what was imported now, not what the checkout holds hours later
+    provenance = {"code_version": code_version(), "software": software_versions()}
     out = Path(config.out)
     staging = out / STAGING
     saved = _read_staging(staging, config)
@@ -517,7 +519,14 @@ def collect(config: CollectConfig) -> dict:
             del st.records[a]
 
     new_records = _run_jobs(config, states, staging)
-    manifest = assemble(out, config=config, saved=saved, new_records=new_records, wall_seconds=time.time() - t_start)
+    manifest = assemble(
+        out,
+        config=config,
+        saved=saved,
+        new_records=new_records,
+        wall_seconds=time.time() - t_start,
+        provenance=provenance,
+    )
     return manifest
 
 
@@ -642,11 +651,13 @@ def assemble(
     saved: dict | None = None,
     new_records: Sequence[dict] = (),
     wall_seconds: float = 0.0,
+    provenance: dict | None = None,
 ) -> dict:
     """(Re)build the dataset in ``out`` from its staged episodes, and write the manifest and attempts table.
 
     Every task ever staged in ``out`` is included, with the first ``demos_per_task`` episodes (by attempt) of
-    the latest run that asked for it, tasks in increasing id.
+    the latest run that asked for it, tasks in increasing id. ``provenance`` (``code_version``, ``software``) is
+    what the run read when it started; without it (``--assemble-only``) they are read now.
     """
     from safetensors.numpy import load_file
 
@@ -700,12 +711,16 @@ def assemble(
         by_key[(r["task"], r["attempt"])] = r
     all_records = [by_key[k] for k in sorted(by_key)]
     write_json(out / ATTEMPTS_JSON, all_records)
-    manifest = _manifest(out, saved, episodes, all_records, new_records, summary, config, wall_seconds, t_assemble)
+    manifest = _manifest(
+        out, saved, episodes, all_records, new_records, summary, config, wall_seconds, t_assemble, provenance
+    )
     write_json(out / MANIFEST, manifest)
     return manifest
 
 
-def _manifest(out, saved, episodes, records, new_records, summary, config, wall_seconds, t_assemble) -> dict:
+def _manifest(
+    out, saved, episodes, records, new_records, summary, config, wall_seconds, t_assemble, provenance
+) -> dict:
     inv = saved["invariants"]
     tasks = {}
     for t in sorted(int(k) for k in saved["targets"]):
@@ -743,9 +758,9 @@ def _manifest(out, saved, episodes, records, new_records, summary, config, wall_
     run = {
         "command": (config.command if config and config.command else None) or " ".join(sys.argv),
         "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
-        "code_version": code_version(),
+        "code_version": provenance["code_version"] if provenance else code_version(),
         "machine": machine_description(),
-        "software": software_versions(),
+        "software": provenance["software"] if provenance else software_versions(),
         "workers": config.workers if config else None,
         "tasks": list(config.tasks) if config else None,
         "new_attempts": len(new_records),
