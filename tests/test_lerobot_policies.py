@@ -7,6 +7,7 @@ Python 3.12 environment scripts/bootstrap_lerobot.sh builds; elsewhere they skip
 """
 
 import json
+import math
 import shutil
 from pathlib import Path
 
@@ -343,4 +344,6 @@ def test_one_libero_episode_with_the_memory_augmented_reduced_pi0(tmp_path, data
         env.close()
     assert res.steps == 10 and res.queries == 2
     info = agent.last_info
-    assert info["mode"] == "mapvla" and 0.0 <= info["alpha"] <= 1.0 and "stage" in info
+    assert info["mode"] == "mapvla" and "stage" in info
+    # the paper's blend weight (plain distances, temperature 1), recomputed from the distances the agent logs
+    assert info["alpha"] == pytest.approx(1.0 / (1.0 + math.exp(info["d_mem"] - info["d_base"])), abs=1e-5)

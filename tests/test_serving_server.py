@@ -1,6 +1,7 @@
 """The websocket server on the loopback address: openpi's client unchanged, bad input, faults, disconnects,
 concurrent clients, and RemoteAgent agreeing exactly with in-process evaluation."""
 
+import math
 import threading
 import time
 import urllib.request
@@ -96,7 +97,9 @@ def test_openpi_client_talks_to_the_server_unchanged(server, model):
         assert np.all(np.isfinite(out["actions"]))
         mem = out["memory"]
         assert mem["mode"] == "mapvla" and 0 <= mem["stage"] < library.tasks[1].num_stages
-        assert 0.0 <= mem["alpha"] <= 1.0 and mem["distance"] >= 0 and mem["retrieval_ms"] >= 0
+        # the paper's blend weight (plain distances, temperature 1), recomputed from the distances it reports
+        assert mem["alpha"] == pytest.approx(1.0 / (1.0 + math.exp(mem["d_mem"] - mem["d_base"])), abs=1e-5)
+        assert mem["distance"] >= 0 and mem["retrieval_ms"] >= 0
         assert mem["policy_ms"] > 0 and out["server_timing"]["infer_ms"] > 0
         assert out["episode"]["index"] == 0 and out["episode"]["query"] == k
     with pytest.raises(RuntimeError, match="observation/state has shape"):
