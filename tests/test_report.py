@@ -353,3 +353,23 @@ def test_latency_says_where_each_variant_ran_and_compares_only_one_machine(tmp_p
     md = (tmp_path / "report" / "report.md").read_text()
     assert "| cpu A | 1.0 |" in md and "No dual-pass ratio: base and MAP-VLA episodes ran on different machines" in md
     assert "dual_pass_ratio" not in json.dumps(data)
+
+
+def test_paired_rows_say_when_the_two_sides_ran_on_different_machines(tmp_path):
+    eps = _episodes()
+    for e in eps:  # the ablation modes on a second machine, base and MAP-VLA from a run older than the field
+        if e["variant"] in ("universal", "task", "stage"):
+            e["machine"] = "cpu B"
+    _write(tmp_path / "main", eps)
+    data = write_report(tmp_path / "report", {"main": tmp_path / "main"}, "pytest")
+    md = (tmp_path / "report" / "report.md").read_text()
+    ab = data["paired_ablation"]
+    assert ab["stage vs base"]["machines"] == {"base": ["unrecorded"], "stage": ["cpu B"]}
+    assert ab["stage vs task"]["machines"] == {"task": ["cpu B"], "stage": ["cpu B"]}
+    note = next(line for line in md.splitlines() if line.startswith("*Sides that ran on different"))
+    assert "Stage prompt vs Base VLA (cpu B against unrecorded)" in note
+    assert "Stage prompt vs Task prompt" not in note and "MAP-VLA vs Base VLA" not in note
+    # one machine throughout: no such note
+    _write(tmp_path / "same", _episodes())
+    write_report(tmp_path / "report2", {"main": tmp_path / "same"}, "pytest")
+    assert "Sides that ran on different" not in (tmp_path / "report2" / "report.md").read_text()

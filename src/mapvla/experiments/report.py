@@ -271,18 +271,41 @@ def paired_rows(sec: Section, pairs: list[tuple[str, str]], labels: dict[str, st
         "|---|---|---|---|---|---|---|---|",
     ]
     out = {}
+    apart = []
     for base, var in pairs:
         c = compare_variants(sec.episodes, base, var)
         if c is None:
             continue
-        out[f"{var} vs {base}"] = c.to_dict()
+        key = f"{var} vs {base}"
+        out[key] = c.to_dict()
+        machines = {v: variant_machines(sec.episodes, v) for v in (base, var)}
+        out[key]["machines"] = machines
+        if len(set(machines[base]) | set(machines[var])) > 1:
+            apart.append(
+                f"{labels.get(var, var)} vs {labels.get(base, base)} "
+                f"({'; '.join(machines[var])} against {'; '.join(machines[base])})"
+            )
         rows.append(f"| {labels.get(var, var)} vs {labels.get(base, base)} | {_comparison_cells(c, bold=True)}")
     note = (
         "*Pairs: the same (task, init state, seed) and policy noise under both variants. Interval: percentile "
         "bootstrap of the mean paired difference, resampling pairs within each task (10,000 resamples). "
         "McNemar: exact two-sided test on the discordant pairs (better / worse).*"
     )
+    if apart:
+        # across CPUs the same episode's simulation and policy arithmetic part by float rounding, so a pair
+        # whose two sides ran on two machines shares its init state, seed and noise but not its exact path
+        note += (
+            "\n\n*Sides that ran on different (or unrecorded) machines: "
+            + "; ".join(apart)
+            + ". Such pairs share init state, seed and policy noise, not the exact simulation (episodes part "
+            "by floating-point rounding across CPUs), so their pairing is looser than same-machine pairs.*"
+        )
     return ("\n".join(rows) + "\n\n" + note) if out else "", out
+
+
+def variant_machines(episodes: list[dict], variant: str) -> list[str]:
+    """The machines a variant's episode records name (``unrecorded`` for records older than the field)."""
+    return sorted({e.get("machine") or UNRECORDED for e in episodes if e["variant"] == variant})
 
 
 UNRECORDED = "unrecorded"
