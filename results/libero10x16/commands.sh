@@ -71,3 +71,16 @@ mapvla evaluate --policy $R/policy/checkpoint_best --library $R/memory --modes m
   --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.first_trial 10 --protocol.trials 10 --protocol.seeds 7 \
   --workers 2 --out $R/eval/main
 # then the report as above (section 2 pairs every variant on the init states it shares with the base and MAP-VLA)
+
+# Prompts rebuilt at lr 3e-4 with no per-prompt step selection (2026-12-22, AMD EPYC 2 cores, 24 GiB, no GPU).
+# The dataset first (128 min on 2 workers, nothing else on the cores but ~8 min of targeted pytest; identical,
+# episode for episode, to artifacts/data/libero10-16-epyc.manifest.json, the same command's run earlier that day
+# on an EPYC: 160 episodes, 53 706 frames; the Xeon's collection drifts from it, docs/datasets.md):
+mapvla collect --tasks 0 1 2 3 4 5 6 7 8 9 --demos-per-task 16 --workers 2 --out $D
+python scripts/dataset_manifest.py $D artifacts/data/libero10-16-epyc.manifest.json --verify
+# then 500 steps at lr 3e-4, every prompt kept at its last step (13 min, 2 threads, cores otherwise idle);
+# committed as artifacts/memory-libero10x16-lr3e-4 (without its tuning/ checkpoints), its tuning report and log
+# also in results/libero10x16/lr3e-4/
+mapvla build-memory --policy $R/policy/checkpoint_best --data $D --out $R/memory-3e4-last \
+  --holdout-per-task 2 --memory.tune.steps 500 --memory.tune.select last --memory.tune.lr 3e-4 \
+  --memory.tune.eval_every 100 --memory.tune.num_threads 2
