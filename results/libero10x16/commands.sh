@@ -84,3 +84,8 @@ python scripts/dataset_manifest.py $D artifacts/data/libero10-16-epyc.manifest.j
 mapvla build-memory --policy $R/policy/checkpoint_best --data $D --out $R/memory-3e4-last \
   --holdout-per-task 2 --memory.tune.steps 500 --memory.tune.select last --memory.tune.lr 3e-4 \
   --memory.tune.eval_every 100 --memory.tune.num_threads 2
+# The lr 3e-4 library on 20 demos nothing saw (seed 1000; recollected on the EPYC, 16 min: its episodes differ
+# from the Xeon's libero10-fresh2 manifest by the cross-machine drift; 4 min to measure, cores otherwise idle):
+mapvla collect --tasks 0 1 2 3 4 5 6 7 8 9 --demos-per-task 2 --seed 1000 --workers 2 --out runs/data/libero10-fresh
+mapvla diagnose --library artifacts/memory-libero10x16-lr3e-4 --policy artifacts/pi0tiny-libero10x16/checkpoint \
+  --data runs/data/libero10-fresh --out results/libero10x16/lr3e-4/prompt_losses_fresh.json
