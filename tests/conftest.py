@@ -1,6 +1,8 @@
 """Test set-up: CPU only, few threads, and a shared tiny policy + frames fixture."""
 
+import importlib.util
 import os
+from pathlib import Path
 
 os.environ.setdefault("CUDA_VISIBLE_DEVICES", "")
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -107,3 +109,12 @@ def trained_tiny(tiny_config, tiny_frames, tmp_path_factory):
         steps=150, batch_size=16, lr=2e-3, warmup_steps=10, checkpoint_every=150, log_every=10, shift_pad=0
     )
     return SimpleNamespace(policy=train_policy(tiny_frames, out, tiny_config, cfg, progress=False), run_dir=out)
+
+
+def load_script(name: str):
+    """A module of ``scripts/`` (not a package), imported from its file: ``load_script("compare_evals")``."""
+    path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod

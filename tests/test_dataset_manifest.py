@@ -2,20 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import shutil
 from pathlib import Path
+
+from conftest import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "tests" / "data" / "libero10_tiny"
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("dataset_manifest", ROOT / "scripts" / "dataset_manifest.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("dataset_manifest")
 
 
 def test_manifest_verifies_a_copy_and_locates_a_change(tmp_path, capsys):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -10,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from conftest import load_script
 from mapvla.eval.drift import PER_QUERY, compare_episodes, drift_summary
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -70,10 +70,7 @@ def test_first_differing_query_matches_a_brute_force_scan(changes):
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("compare_evals", ROOT / "scripts" / "compare_evals.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("compare_evals")
 
 
 def _folder(path, records):
