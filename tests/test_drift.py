@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 from hypothesis import given, settings
@@ -11,8 +10,6 @@ from hypothesis import strategies as st
 
 from conftest import load_script
 from mapvla.eval.drift import PER_QUERY, compare_episodes, drift_summary
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _rec(trial, values, success=False, variant="mapvla"):
