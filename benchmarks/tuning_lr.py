@@ -26,13 +26,11 @@ from pathlib import Path
 
 
 def main(argv=None) -> int:
-    import numpy as np
     import torch
 
-    from mapvla.data.frames import FrameSet
     from mapvla.data.lerobot import open_dataset
     from mapvla.experiments.splits import split_episodes
-    from mapvla.offline.build import MemoryConfig, group_by_task, label_heldout, segment_tasks
+    from mapvla.offline.build import MemoryConfig, prepare_tuning
     from mapvla.offline.prompts import GRANULARITIES, PromptLayout
     from mapvla.offline.tuning import PrefixCache, TuneConfig, tune_prompts
     from mapvla.policies import load_policy
@@ -75,22 +73,14 @@ def main(argv=None) -> int:
         chosen += own if a.demos_per_task is None else own[: a.demos_per_task]
     split = split_episodes(chosen, a.holdout)
     policy = load_policy(a.policy, device="cpu")
-    cams, fr = policy.config.cameras, policy.frame_transform()
+    fr = policy.frame_transform()
     train = [ds.episode(i, images=True, resize=fr) for i in split.train_ids]
     held = [ds.episode(i, images=True, resize=fr) for i in split.heldout_ids]
-    mcfg = MemoryConfig()
-    grouped = group_by_task(train)
-    ordered = [ep for eps in grouped.values() for ep in eps]
-    memories = segment_tasks(ordered, mcfg)
-    frames = FrameSet.from_episodes(ordered, cams)
-    ep_task = np.concatenate([np.full(len(eps), t, dtype=np.int64) for t, eps in enumerate(grouped.values())])
-    f_task, f_stage = ep_task[frames.episode], np.concatenate([lab for m in memories for lab in m.labels])
-    h_pos, h_labels = label_heldout(memories, held, mcfg)
-    hframes = FrameSet.from_episodes(held, cams)
-    h_task, h_stage = h_pos[hframes.episode], np.concatenate(h_labels)
-    stages = tuple(m.num_stages for m in memories)
+    ts = prepare_tuning(policy, train, MemoryConfig(), heldout=held)
+    frames, hframes = ts.frames, ts.heldout_frames
+    f_task, f_stage, h_task, h_stage = ts.frame_task, ts.frame_stage, ts.heldout_task, ts.heldout_stage
+    stages, groups = ts.stages_per_task, ts.frame_group
     lay = PromptLayout(a.granularity, stages)
-    groups = PromptLayout("stage", stages).index(f_task, f_stage)
     cache = PrefixCache(policy, frames, progress=False)
     hcache = PrefixCache(policy, hframes, progress=False)
     print(

@@ -18,11 +18,12 @@ from pathlib import Path
 
 from mapvla.eval.drift import compare_episodes, drift_summary
 from mapvla.eval.runner import EPISODES, read_episodes
+from mapvla.experiments.report import episode_machine
 from mapvla.shared.io import write_json
 
 
 def _where(eps: list[dict]) -> str:
-    machines = sorted({e.get("machine", "unrecorded") for e in eps})
+    machines = sorted({episode_machine(e) for e in eps})
     soft = sorted({str(e.get("software", "unrecorded")) for e in eps})
     return f"machine {'; '.join(machines)}; software {'; '.join(soft)}"
 

@@ -303,12 +303,17 @@ def paired_rows(sec: Section, pairs: list[tuple[str, str]], labels: dict[str, st
     return ("\n".join(rows) + "\n\n" + note) if out else "", out
 
 
-def variant_machines(episodes: list[dict], variant: str) -> list[str]:
-    """The machines a variant's episode records name (``unrecorded`` for records older than the field)."""
-    return sorted({e.get("machine") or UNRECORDED for e in episodes if e["variant"] == variant})
-
-
 UNRECORDED = "unrecorded"
+
+
+def episode_machine(episode: dict) -> str:
+    """The machine an episode record names (``unrecorded`` for records older than the field)."""
+    return episode.get("machine") or UNRECORDED
+
+
+def variant_machines(episodes: list[dict], variant: str) -> list[str]:
+    """The machines a variant's episode records name."""
+    return sorted({episode_machine(e) for e in episodes if e["variant"] == variant})
 
 
 def latency_stats(episodes: list[dict]) -> dict:
@@ -320,7 +325,7 @@ def latency_stats(episodes: list[dict]) -> dict:
         d = by.setdefault(e["variant"], {"retrieval": [], "policy": [], "machines": set(), "load": []})
         d["retrieval"] += e.get("retrieval_ms", [])
         d["policy"] += e.get("policy_ms", [])
-        d["machines"].add(e.get("machine") or UNRECORDED)
+        d["machines"].add(episode_machine(e))
         if e.get("load1") is not None:
             d["load"].append(float(e["load1"]))
     for v, d in by.items():

@@ -156,6 +156,68 @@ def prompt_names(layout: PromptLayout, tasks: Sequence[TaskMemory]) -> list[dict
     return [{"task": t.key, "stage": k} for t in tasks for k in range(t.num_stages)]
 
 
+@dataclass(frozen=True)
+class TuningSet:
+    """What prompt tuning runs on: the segmented tasks and, per frame of the memory's and the held-out
+    demonstrations, the task position and stage label that index a prompt of any granularity."""
+
+    grouped: dict[str, list[Episode]]
+    tasks: list[TaskMemory]
+    frames: FrameSet
+    frame_task: np.ndarray
+    frame_stage: np.ndarray
+    # (task, stage) group of every frame: batches are balanced over these whatever the granularity
+    frame_group: np.ndarray
+    segmentation_seconds: float
+    heldout_frames: FrameSet | None = None
+    heldout_task: np.ndarray | None = None
+    heldout_stage: np.ndarray | None = None
+
+    @property
+    def stages_per_task(self) -> tuple[int, ...]:
+        return tuple(t.num_stages for t in self.tasks)
+
+
+def prepare_tuning(
+    policy: VLAPolicy,
+    episodes: Sequence[Episode],
+    config: MemoryConfig = MemoryConfig(),
+    frames: FrameSet | None = None,
+    heldout: Sequence[Episode] = (),
+) -> TuningSet:
+    """Segment ``episodes`` by task, label every frame with its stage, and label ``heldout`` episodes by
+    alignment to their task's reference (the same transfer every memory demonstration gets)."""
+    t0 = time.time()
+    grouped = group_by_task(episodes)
+    ordered = [ep for eps in grouped.values() for ep in eps]
+    tasks = segment_tasks(ordered, config)
+    t_seg = time.time() - t0
+    cams = policy.config.cameras  # type: ignore[attr-defined]
+    # the policy's transform of stored frames (idempotent on frames that already went through it)
+    transform = policy.frame_transform()
+    if frames is None:
+        frames = FrameSet.from_episodes(ordered, cams, resize=transform)
+    if len(frames.episode_ids) != len(ordered) or any(
+        a != b.episode_index for a, b in zip(frames.episode_ids, ordered, strict=True)
+    ):
+        raise ValueError("frames must hold the same episodes in task order (build them from group_by_task)")
+    ep_task = np.concatenate([np.full(len(eps), t, dtype=np.int64) for t, eps in enumerate(grouped.values())])
+    frame_task = ep_task[frames.episode]
+    frame_stage = np.concatenate([lab for t in tasks for lab in t.labels])
+    assert len(frame_stage) == len(frames)
+    frame_group = PromptLayout("stage", tuple(t.num_stages for t in tasks)).index(frame_task, frame_stage)
+    ho = {}
+    if heldout:
+        ho_pos, ho_labels = label_heldout(tasks, heldout, config)
+        ho_frames = FrameSet.from_episodes(list(heldout), cams, resize=transform)
+        ho = {
+            "heldout_frames": ho_frames,
+            "heldout_task": ho_pos[ho_frames.episode],
+            "heldout_stage": np.concatenate(ho_labels),
+        }
+    return TuningSet(grouped, tasks, frames, frame_task, frame_stage, frame_group, t_seg, **ho)
+
+
 def build_memory(
     policy: VLAPolicy,
     episodes: Sequence[Episode],
@@ -181,35 +243,9 @@ def build_memory(
     if both:
         raise InputError(f"episodes {both[:10]} are both memory and held-out demonstrations")
     out.mkdir(parents=True, exist_ok=True)
-    t0 = time.time()
-    grouped = group_by_task(episodes)
-    ordered = [ep for eps in grouped.values() for ep in eps]
-    tasks = segment_tasks(ordered, config)
-    t_seg = time.time() - t0
-    cams = policy.config.cameras  # type: ignore[attr-defined]
-    # the policy's transform of stored frames (idempotent on frames that already went through it)
-    transform = policy.frame_transform()
-    if frames is None:
-        frames = FrameSet.from_episodes(ordered, cams, resize=transform)
-    if len(frames.episode_ids) != len(ordered) or any(
-        a != b.episode_index for a, b in zip(frames.episode_ids, ordered, strict=True)
-    ):
-        raise ValueError("frames must hold the same episodes in task order (build them from group_by_task)")
-    # per frame: the task position and the stage label of its episode
-    ep_task = np.concatenate([np.full(len(eps), t, dtype=np.int64) for t, eps in enumerate(grouped.values())])
-    ep_labels = [lab for t in tasks for lab in t.labels]
-    frame_task = ep_task[frames.episode]
-    frame_stage = np.concatenate(ep_labels)
-    assert len(frame_stage) == len(frames)
-    stages_per_task = tuple(t.num_stages for t in tasks)
-    # batches are balanced over (task, stage) groups whatever the granularity
-    frame_group = PromptLayout("stage", stages_per_task).index(frame_task, frame_stage)
-
-    ho_frames = ho_task = ho_stage = None
-    if heldout:
-        ho_pos, ho_labels = label_heldout(tasks, heldout, config)
-        ho_frames = FrameSet.from_episodes(heldout, cams, resize=transform)
-        ho_task, ho_stage = ho_pos[ho_frames.episode], np.concatenate(ho_labels)
+    ts = prepare_tuning(policy, episodes, config, frames=frames, heldout=heldout)
+    tasks, frames, stages_per_task = ts.tasks, ts.frames, ts.stages_per_task
+    ho_frames = ts.heldout_frames
 
     prompts, tune_log, report = {}, {}, {}
     cache = (
@@ -228,16 +264,16 @@ def build_memory(
         res = tune_prompts(
             policy,
             frames,
-            lay.index(frame_task, frame_stage),
+            lay.index(ts.frame_task, ts.frame_stage),
             lay.num_prompts,
             tcfg,
             out_dir=out / "tuning" / g,
             desc=f"tune {g} prompts ({lay.num_prompts})",
             progress=progress,
             cache=cache,
-            groups=frame_group,
+            groups=ts.frame_group,
             heldout=ho_frames,
-            heldout_index=None if ho_frames is None else lay.index(ho_task, ho_stage),
+            heldout_index=None if ho_frames is None else lay.index(ts.heldout_task, ts.heldout_stage),
             heldout_cache=ho_cache,
         )
         prompts[g] = res.prompts
@@ -260,7 +296,7 @@ def build_memory(
         "horizon": policy.action_horizon,
         "state_layout": "eef_pos(3) axis_angle(3) gripper_qpos(2)",
         "tune": asdict(config.tune),
-        "segmentation_seconds": round(t_seg, 2),
+        "segmentation_seconds": round(ts.segmentation_seconds, 2),
         "frames": len(frames),
         "heldout_episodes": [ep.episode_index for ep in heldout],
     }
