@@ -28,6 +28,11 @@ def _where(eps: list[dict]) -> str:
     return f"machine {'; '.join(machines)}; software {'; '.join(soft)}"
 
 
+def _g(x: float | None) -> str:
+    # a relative difference exists only where the first differing field is numeric in both records
+    return "n/a" if x is None else f"{x:.2g}"
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("a", type=Path, help="evaluation folder (holds episodes.jsonl)")
@@ -57,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"episodes that part: {s['common'] - s['identical']}, at query 0 in {s['parted_at_query_0']}; first "
             f"differing query median {s['first_query_median']}; relative difference there median "
-            f"{s['relative_at_first_median']:.2g}, max {s['relative_at_first_max']:.2g}"
+            f"{_g(s['relative_at_first_median'])}, max {_g(s['relative_at_first_max'])}"
         )
     for d in [d for d in drifts if not d.identical][: a.show]:
         v, t, seed, trial = d.key

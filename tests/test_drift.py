@@ -97,3 +97,16 @@ def test_script_refuses_a_folder_without_episodes_in_one_line(tmp_path, capsys):
         mod.main([str(tmp_path / "a"), str(tmp_path / "b")])
     assert e.value.code == 2
     assert "no episodes.jsonl (not an evaluation folder)" in capsys.readouterr().err
+
+
+def test_script_reads_runs_whose_logs_part_only_by_length(tmp_path, capsys):
+    # the only difference is a shorter per-query log (one side logged fewer fields or queries): no relative
+    # difference exists, and the summary says so instead of failing on it
+    short = _rec(0, _values())
+    short["stages"] = short["stages"][:2]
+    _folder(tmp_path / "a", [_rec(0, _values())])
+    _folder(tmp_path / "b", [short])
+    assert _script().main([str(tmp_path / "a"), str(tmp_path / "b")]) == 0
+    out = capsys.readouterr().out
+    assert "relative difference there median n/a, max n/a" in out
+    assert "query 2, stages" in out
