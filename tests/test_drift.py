@@ -110,3 +110,14 @@ def test_script_reads_runs_whose_logs_part_only_by_length(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "relative difference there median n/a, max n/a" in out
     assert "query 2, stages" in out
+
+
+def test_a_field_only_one_side_logged_is_not_a_parting():
+    # records older than chunk_sum lack it: the runs part where a field both logged differs, not at query 0
+    old, new = _rec(0, _values()), _rec(0, _values())
+    del old["chunk_sum"]
+    new["d_mem"][2] += 0.5
+    (d,) = compare_episodes([old], [new])
+    assert (d.first_query, d.field) == (2, "d_mem")
+    (same,) = compare_episodes([old], [_rec(0, _values())])
+    assert same.identical

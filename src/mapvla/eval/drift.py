@@ -37,7 +37,9 @@ def _key(r: dict) -> tuple:
 
 
 def compare_episodes(a: list[dict], b: list[dict]) -> list[EpisodeDrift]:
-    """One :class:`EpisodeDrift` per episode present in both lists (matched by variant, task, seed, trial)."""
+    """One :class:`EpisodeDrift` per episode present in both lists (matched by variant, task, seed, trial).
+
+    Only the per-query fields both records carry are compared."""
     other = {_key(r): r for r in b}
     out = []
     for r in a:
@@ -48,7 +50,10 @@ def compare_episodes(a: list[dict], b: list[dict]) -> list[EpisodeDrift]:
         outcome = any(r.get(f) != s.get(f) for f in OUTCOME)
         first, field, values = None, None, None
         for f in PER_QUERY:
-            x, y = r.get(f) or [], s.get(f) or []
+            if f not in r or f not in s:
+                # a field one side never logged (records older than it) says nothing about the simulation
+                continue
+            x, y = r[f] or [], s[f] or []
             i = next((i for i, (u, v) in enumerate(zip(x, y, strict=False)) if u != v), None)
             if i is None and len(x) != len(y):
                 i = min(len(x), len(y))
