@@ -58,6 +58,11 @@ def main(argv: list[str] | None = None) -> int:
         f"{s['common']} common episodes: {s['identical']} identical, {s['outcome_differs']} with another outcome "
         f"(success differs in {s['success_differs']}; successes A {s['successes'][0]}, B {s['successes'][1]})"
     )
+    if s["outcome_only"]:
+        print(
+            f"{s['outcome_only']} of them share no logged per-query value (e.g. base records older than chunk_sum): "
+            "compared on their outcome alone"
+        )
     if s["first_query_median"] is not None:
         print(
             f"episodes that part: {s['common'] - s['identical']}, at query 0 in {s['parted_at_query_0']}; first "

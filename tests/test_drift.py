@@ -120,4 +120,11 @@ def test_a_field_only_one_side_logged_is_not_a_parting():
     (d,) = compare_episodes([old], [new])
     assert (d.first_query, d.field) == (2, "d_mem")
     (same,) = compare_episodes([old], [_rec(0, _values())])
-    assert same.identical
+    assert same.identical and same.values_compared == 4 * (len(PER_QUERY) - 1)
+    # a base record logs empty ensemble lists; without chunk_sum on one side nothing per query is compared
+    blank = {f: [] for f in PER_QUERY}
+    b_old, b_new = _rec(0, blank, variant="base"), _rec(0, dict(blank, chunk_sum=[1.0, 2.0]), variant="base")
+    del b_old["chunk_sum"]
+    (base,) = compare_episodes([b_old], [b_new])
+    assert base.identical and base.values_compared == 0
+    assert drift_summary([same, base])["outcome_only"] == 1

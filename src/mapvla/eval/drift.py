@@ -30,6 +30,7 @@ class EpisodeDrift:
     field: str | None  # the first field (in PER_QUERY order) that differs there
     values: tuple[float, float] | None  # its two values at that query
     relative: float | None  # |a - b| / max(|a|, |b|) there
+    values_compared: int = 0  # per-query values both records logged (0: the outcome alone was compared)
 
 
 def _key(r: dict) -> tuple:
@@ -48,12 +49,13 @@ def compare_episodes(a: list[dict], b: list[dict]) -> list[EpisodeDrift]:
             continue
         s = other[k]
         outcome = any(r.get(f) != s.get(f) for f in OUTCOME)
-        first, field, values = None, None, None
+        first, field, values, compared = None, None, None, 0
         for f in PER_QUERY:
             if f not in r or f not in s:
                 # a field one side never logged (records older than it) says nothing about the simulation
                 continue
             x, y = r[f] or [], s[f] or []
+            compared += min(len(x), len(y))
             i = next((i for i, (u, v) in enumerate(zip(x, y, strict=False)) if u != v), None)
             if i is None and len(x) != len(y):
                 i = min(len(x), len(y))
@@ -65,7 +67,9 @@ def compare_episodes(a: list[dict], b: list[dict]) -> list[EpisodeDrift]:
             scale = max(abs(values[0]), abs(values[1]))
             rel = abs(values[0] - values[1]) / scale if scale > 0 else 0.0
         success = (bool(r.get("success")), bool(s.get("success")))
-        out.append(EpisodeDrift(k, not outcome and first is None, outcome, success, first, field, values, rel))
+        out.append(
+            EpisodeDrift(k, not outcome and first is None, outcome, success, first, field, values, rel, compared)
+        )
     return out
 
 
@@ -76,6 +80,7 @@ def drift_summary(drifts: list[EpisodeDrift]) -> dict:
     return {
         "common": len(drifts),
         "identical": sum(d.identical for d in drifts),
+        "outcome_only": sum(d.values_compared == 0 for d in drifts),
         "outcome_differs": sum(d.outcome_differs for d in drifts),
         "success_differs": sum(d.success[0] != d.success[1] for d in drifts),
         "successes": [sum(d.success[0] for d in drifts), sum(d.success[1] for d in drifts)],
