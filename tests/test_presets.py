@@ -17,3 +17,11 @@ def test_demo_preset_uses_the_committed_ten_task_policy_and_its_memory():
     assert ids == set(range(10)), "the demo's memory covers all ten libero_10 tasks"
     assert set(demo.main.tasks) <= ids and set(demo.tasks) == set(demo.main.tasks)
     assert demo.experiments == ("main",) and demo.main_modes == ("base", "mapvla")
+
+
+def test_default_preset_keeps_prompts_at_their_last_step_and_logs_their_heldout_loss():
+    # per-prompt step choice on a few held-out frames measured as noise (docs/policy.md): the default keeps
+    # the last step, at the learning rate chosen by held-out loss, and still logs the held-out curve
+    tune = PRESETS["default"].memory.tune
+    assert (tune.select, tune.lr) == ("last", 3e-4) and tune.eval_every > 0
+    assert PRESETS["default"].train.select == "heldout"

@@ -69,11 +69,13 @@ class RunConfig:
 
 
 #: The ten-task experiment at this machine's size: a generalist base on all ten tasks (held-out demos for
-#: choosing its checkpoint and the prompts' steps), main table on openpi's protocol (50 init states, seed 7),
-#: the ablation on 20 init states, the perturbations on 5 and the few-shot base (10 demos per task) on 20.
+#: choosing its checkpoint and for logging the prompts' held-out loss), main table on openpi's protocol (50
+#: init states, seed 7), the ablation on 20 init states, the perturbations on 5 and the few-shot base (10
+#: demos per task) on 20. Prompts keep their last step: choosing each prompt's step on its few held-out frames
+#: measured as noise (-4.4% in-sample, -0.3% cross-fitted; docs/policy.md).
 DEFAULT_RUN = RunConfig(
     train=TrainConfig(steps=36000, warmup_steps=1000, eval_every=2000, select="heldout", checkpoint_every=1000),
-    memory=MemoryConfig(tune=TuneConfig(select="heldout", eval_every=250)),
+    memory=MemoryConfig(tune=TuneConfig(select="last", eval_every=250)),
     main_modes=("base", "mapvla"),
     main=Protocol(trials=50, seeds=(7,)),
     ablation_modes=("universal", "task", "stage"),
