@@ -29,7 +29,7 @@ def _where(eps: list[dict]) -> str:
 
 
 def _g(x: float | None) -> str:
-    # a relative difference exists only where the first differing field is numeric in both records
+    # a relative difference exists only where the runs part at a value both logged (not where one log ends)
     return "n/a" if x is None else f"{x:.2g}"
 
 

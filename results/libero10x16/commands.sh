@@ -89,3 +89,17 @@ mapvla build-memory --policy $R/policy/checkpoint_best --data $D --out $R/memory
 mapvla collect --tasks 0 1 2 3 4 5 6 7 8 9 --demos-per-task 2 --seed 1000 --workers 2 --out runs/data/libero10-fresh
 mapvla diagnose --library artifacts/memory-libero10x16-lr3e-4 --policy artifacts/pi0tiny-libero10x16/checkpoint \
   --data runs/data/libero10-fresh --out results/libero10x16/lr3e-4/prompt_losses_fresh.json
+
+# The lr 3e-4 library rolled out (2026-12-22, AMD EPYC 2 cores, 24 GiB, no GPU; 2 workers, nice 5; beside it
+# a few short pytest runs and one full pytest run during the task mode): every arm on this one machine, into a
+# fresh folder, one request per mode (base 35 min, stage 37, mapvla 35, task ~41). Committed as
+# results/libero10x16/lr3e-4/eval/ with its report.
+for m in base stage mapvla task; do
+  mapvla evaluate --policy artifacts/pi0tiny-libero10x16/checkpoint --library artifacts/memory-libero10x16-lr3e-4 \
+    --modes $m --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.first_trial 0 --protocol.trials 10 \
+    --protocol.seeds 7 --workers 2 --out $R/eval/lr3e4
+done
+mapvla report --main results/libero10x16/lr3e-4/eval --library artifacts/memory-libero10x16-lr3e-4 \
+  --prompt-losses results/libero10x16/lr3e-4/prompt_losses_fresh.json --out results/libero10x16/lr3e-4/report
+# the same base on the two machines, episode by episode (19 of 100 successes differ: docs/experiments.md)
+python scripts/compare_evals.py $R/eval/main $R/eval/lr3e4 --variants base
