@@ -92,7 +92,7 @@ mapvla diagnose --library artifacts/memory-libero10x16-lr3e-4 --policy artifacts
 
 # The lr 3e-4 library rolled out (2026-12-22, AMD EPYC 2 cores, 24 GiB, no GPU; 2 workers, nice 5; beside it
 # a few short pytest runs and one full pytest run during the task mode): every arm on this one machine, into a
-# fresh folder, one request per mode (base 35 min, stage 37, mapvla 35, task ~41). Committed as
+# fresh folder, one request per mode (base 35 min, stage 37, mapvla 35, task 46). Committed as
 # results/libero10x16/lr3e-4/eval/ with its report.
 for m in base stage mapvla task; do
   mapvla evaluate --policy artifacts/pi0tiny-libero10x16/checkpoint --library artifacts/memory-libero10x16-lr3e-4 \
