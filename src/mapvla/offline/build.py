@@ -161,7 +161,6 @@ class TuningSet:
     """What prompt tuning runs on: the segmented tasks and, per frame of the memory's and the held-out
     demonstrations, the task position and stage label that index a prompt of any granularity."""
 
-    grouped: dict[str, list[Episode]]
     tasks: list[TaskMemory]
     frames: FrameSet
     frame_task: np.ndarray
@@ -215,7 +214,7 @@ def prepare_tuning(
             "heldout_task": ho_pos[ho_frames.episode],
             "heldout_stage": np.concatenate(ho_labels),
         }
-    return TuningSet(grouped, tasks, frames, frame_task, frame_stage, frame_group, t_seg, **ho)
+    return TuningSet(tasks, frames, frame_task, frame_stage, frame_group, t_seg, **ho)
 
 
 def build_memory(
