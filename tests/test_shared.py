@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -112,3 +113,51 @@ def test_software_versions_name_the_installed_builds_without_importing_them():
     assert v["numpy"] == np.__version__ and v["torch"] == torch.__version__
     assert v["mujoco"] == importlib.metadata.version("mujoco")
     assert ("robosuite" in sys.modules) == was_imported  # read from metadata, nothing imported
+
+
+def _cpuinfo(**fields):
+    block = "\n".join(f"{k.replace('_', ' ')}\t: {v}" for k, v in fields.items())
+    return f"{block}\n\n{block}\n"  # two processors, as /proc/cpuinfo lists them
+
+
+def test_cpu_description_tells_apart_generations_that_share_a_model_name():
+    from mapvla.shared.provenance import cpu_description
+
+    # a hypervisor reports "AMD EPYC" for both: family, model and the vector ISA differ (and so does rounding)
+    zen3 = _cpuinfo(
+        processor=0,
+        vendor_id="AuthenticAMD",
+        cpu_family=25,
+        model=1,
+        model_name="AMD EPYC",
+        stepping=1,
+        flags="fpu sse4_2 avx avx2 fma",
+    )
+    zen5 = _cpuinfo(
+        processor=0,
+        vendor_id="AuthenticAMD",
+        cpu_family=26,
+        model=2,
+        model_name="AMD EPYC",
+        stepping=1,
+        flags="fpu sse4_2 avx avx2 avx512f avx512_bf16",
+    )
+    assert cpu_description(zen3) == "AMD EPYC (family 25, model 1, stepping 1, AVX2)"
+    assert cpu_description(zen5) == "AMD EPYC (family 26, model 2, stepping 1, AVX-512)"
+    # only the first processor's block is read
+    assert cpu_description(zen5 + "\nprocessor\t: 1\nmodel name\t: other\n") == cpu_description(zen5)
+    arm = "processor\t: 0\nFeatures\t: fp asimd evtstrm\nCPU implementer\t: 0x41\n"
+    assert cpu_description(arm) == "NEON"
+    assert cpu_description("") == ""
+
+
+def test_machine_description_names_this_cpu_generation():
+    import platform
+
+    from mapvla.shared.provenance import cpu_description, machine_description
+
+    desc = machine_description()
+    if platform.system() == "Linux":
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            cpu = cpu_description(f.read())
+        assert desc.startswith(cpu + ", ") and f"{os.cpu_count()} cores" in desc

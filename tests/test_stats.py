@@ -9,7 +9,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mapvla.eval.stats import compare_variants, mcnemar_exact, paired_bootstrap, pairs_for_power, wilson
+from mapvla.eval.stats import (
+    compare_pooled,
+    compare_variants,
+    mcnemar_exact,
+    paired_bootstrap,
+    pairs_for_power,
+    wilson,
+)
 
 FAST = settings(max_examples=60, deadline=None)
 
@@ -148,3 +155,43 @@ def test_compare_variants_pairs_by_task_init_state_and_seed():
     assert c.ci_low <= 0.2 <= c.ci_high
     assert c.mcnemar_p == pytest.approx(2 / 16)
     assert compare_variants(eps, "base", "nothing") is None
+
+
+@given(
+    outcomes=st.lists(st.tuples(st.booleans(), st.booleans(), st.integers(0, 2)), min_size=1, max_size=60),
+    ntasks=st.integers(1, 4),
+)
+@FAST
+def test_pooled_blocks_with_disjoint_pairs_give_the_comparison_of_their_union(outcomes, ntasks):
+    # each pair lands in block 0, 1 or 2 (each its own machine); pooled, the figures are those of all pairs at once
+    blocks = {"a": [], "b": [], "c": []}
+    union = []
+    for i, (b, v, where) in enumerate(outcomes):
+        recs = [_rec("base", i % ntasks, i, 7, b), _rec("stage", i % ntasks, i, 7, v)]
+        blocks["abc"[where]] += recs
+        union += recs
+    pooled, counts = compare_pooled(blocks, "base", "stage", resamples=500)
+    ref = compare_variants(union, "base", "stage", resamples=500)
+    assert pooled == ref
+    assert sum(counts.values()) == len(outcomes)
+    assert counts == {k: sum(1 for *_, w in outcomes if "abc"[w] == k) for k in "abc"}
+
+
+def test_pooled_blocks_never_pair_episodes_of_two_blocks():
+    # the base ran init state 0 on one machine, the variant on another: not a pair, although their keys match
+    blocks = {
+        "xeon": [_rec("base", 0, 0, 7, False), _rec("base", 0, 1, 7, False), _rec("stage", 0, 1, 7, True)],
+        "epyc": [_rec("stage", 0, 0, 7, True)],
+    }
+    c, counts = compare_pooled(blocks, "base", "stage", resamples=200)
+    assert counts == {"xeon": 1, "epyc": 0}
+    assert c.pairs == 1 and c.unpaired == 2
+    # merged into one list, the same records would make two pairs
+    assert compare_variants([e for eps in blocks.values() for e in eps], "base", "stage").pairs == 2
+    assert compare_pooled({"x": [_rec("base", 0, 0, 7, True)]}, "base", "stage")[0] is None
+
+
+def test_pooled_blocks_refuse_a_pair_that_two_blocks_hold():
+    both = [_rec("base", 3, 4, 7, True), _rec("stage", 3, 4, 7, False)]
+    with pytest.raises(ValueError, match="task 3, init state 4, seed 7 is paired in both a and b"):
+        compare_pooled({"a": both, "b": list(both)}, "base", "stage")

@@ -14,7 +14,8 @@ so the comparison of two variants is a comparison of matched episodes. Three too
   share of discordant pairs (the planning side of the two above).
 
 :func:`compare_variants` pairs two variants' episode records by (task, init state, seed) and returns all
-of it; episodes without a partner are counted and left out.
+of it; episodes without a partner are counted and left out. :func:`compare_pooled` does the same over
+several blocks (each run on one machine), forming every pair inside its block.
 """
 
 from __future__ import annotations
@@ -32,6 +33,9 @@ __all__ = [
     "pairs_for_power",
     "PairedComparison",
     "compare_variants",
+    "compare_pairs",
+    "compare_pooled",
+    "paired_outcomes",
     "pair_key",
 ]
 
@@ -150,18 +154,12 @@ class PairedComparison:
         return asdict(self)
 
 
-def compare_variants(
-    episodes: Iterable[Mapping],
-    baseline: str,
-    variant: str,
-    *,
-    confidence: float = 0.95,
-    resamples: int = 10000,
-    seed: int = 0,
-) -> PairedComparison | None:
-    """Pair ``variant``'s episodes with ``baseline``'s on (task, init state, seed); ``None`` if none pair.
-
-    Records with an ``error`` (the episode could not be run) are left out, with their partner."""
+def paired_outcomes(
+    episodes: Iterable[Mapping], baseline: str, variant: str
+) -> tuple[dict[tuple, tuple[bool, bool]], int]:
+    """``{(task, init state, seed): (baseline success, variant success)}`` over the episodes both variants ran,
+    and the count of episodes of either variant without a partner. Records with an ``error`` (the episode could
+    not be run) are left out, with their partner."""
     by: dict[str, dict[tuple, bool]] = {baseline: {}, variant: {}}
     for rec in episodes:
         v = rec.get("variant")
@@ -169,10 +167,26 @@ def compare_variants(
             by[v][pair_key(rec)] = bool(rec["success"])
     common = sorted(set(by[baseline]) & set(by[variant]))
     unpaired = len(by[baseline]) + len(by[variant]) - 2 * len(common)
-    if not common:
+    return {k: (by[baseline][k], by[variant][k]) for k in common}, unpaired
+
+
+def compare_pairs(
+    pairs: Mapping[tuple, tuple[bool, bool]],
+    baseline: str,
+    variant: str,
+    *,
+    unpaired: int = 0,
+    confidence: float = 0.95,
+    resamples: int = 10000,
+    seed: int = 0,
+) -> PairedComparison | None:
+    """The paired comparison of matched outcomes ``{key: (baseline success, variant success)}``, keys starting
+    with the task (the bootstrap's stratum); ``None`` if there are none."""
+    if not pairs:
         return None
-    b0 = np.array([by[baseline][k] for k in common], dtype=np.float64)
-    v1 = np.array([by[variant][k] for k in common], dtype=np.float64)
+    common = sorted(pairs)
+    b0 = np.array([pairs[k][0] for k in common], dtype=np.float64)
+    v1 = np.array([pairs[k][1] for k in common], dtype=np.float64)
     tasks = np.array([k[0] for k in common])
     lo, hi = paired_bootstrap(v1 - b0, tasks, resamples=resamples, confidence=confidence, seed=seed)
     improved = int(np.sum((b0 == 0) & (v1 == 1)))
@@ -192,3 +206,59 @@ def compare_variants(
         mcnemar_p=mcnemar_exact(improved, worsened),
         unpaired=unpaired,
     )
+
+
+def compare_variants(
+    episodes: Iterable[Mapping],
+    baseline: str,
+    variant: str,
+    *,
+    confidence: float = 0.95,
+    resamples: int = 10000,
+    seed: int = 0,
+) -> PairedComparison | None:
+    """Pair ``variant``'s episodes with ``baseline``'s on (task, init state, seed); ``None`` if none pair.
+
+    Records with an ``error`` (the episode could not be run) are left out, with their partner."""
+    pairs, unpaired = paired_outcomes(episodes, baseline, variant)
+    return compare_pairs(
+        pairs, baseline, variant, unpaired=unpaired, confidence=confidence, resamples=resamples, seed=seed
+    )
+
+
+def compare_pooled(
+    blocks: Mapping[str, Iterable[Mapping]],
+    baseline: str,
+    variant: str,
+    *,
+    confidence: float = 0.95,
+    resamples: int = 10000,
+    seed: int = 0,
+) -> tuple[PairedComparison | None, dict[str, int]]:
+    """One paired comparison over several blocks of episodes (name -> records), each pair formed inside one block.
+
+    A block is what ran together on one machine: across CPUs the same (task, init state, seed) is not the same
+    rollout (rounding enters at the first policy query), so a pair is exact only within a block, and pooling
+    pairs of several blocks keeps every pair exact where pooling their records would not. The same (task, init
+    state, seed) paired in two blocks is refused (it would count twice). Returns the comparison and the pairs
+    each block contributed."""
+    pooled: dict[tuple, tuple[bool, bool]] = {}
+    where: dict[tuple, str] = {}
+    counts: dict[str, int] = {}
+    unpaired = 0
+    for name, eps in blocks.items():
+        pairs, u = paired_outcomes(eps, baseline, variant)
+        for k in pairs:
+            if k in where:
+                raise ValueError(
+                    f"{baseline} vs {variant}: task {k[0]}, init state {k[1]}, seed {k[2]} is paired in both "
+                    f"{where[k]} and {name}; pool blocks whose pairs do not overlap"
+                )
+            where[k] = name
+        pooled.update(pairs)
+        counts[name] = len(pairs)
+        unpaired += u
+    c = compare_pairs(
+        pooled, baseline, variant, unpaired=unpaired, confidence=confidence, resamples=resamples, seed=seed
+    )
+    return c, counts

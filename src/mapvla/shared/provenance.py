@@ -10,7 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-__all__ = ["machine_description", "code_version", "software_versions"]
+__all__ = ["machine_description", "cpu_description", "code_version", "software_versions"]
 
 
 def _accelerator() -> str:
@@ -22,15 +22,39 @@ def _accelerator() -> str:
     return ", no GPU" if torch is not None else ""
 
 
+#: the widest vector extension first: which SIMD code torch, numpy and mujoco pick (and so their rounding)
+_VECTOR_ISA = (("avx512f", "AVX-512"), ("avx2", "AVX2"), ("avx", "AVX"), ("sse4_2", "SSE4.2"), ("asimd", "NEON"))
+
+
+def cpu_description(cpuinfo: str) -> str:
+    """The CPU of a ``/proc/cpuinfo`` text: model name, then (family, model, stepping, widest vector ISA).
+
+    A hypervisor may report one model name for several CPU generations ("AMD EPYC"), which compute the same
+    rollout with other rounding; family, model and vector extension tell them apart."""
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        key, sep, value = line.partition(":")
+        if not sep:
+            if fields:  # the first processor's block ends at its blank line
+                break
+            continue
+        fields.setdefault(key.strip(), value.strip())
+    name = fields.get("model name") or fields.get("Hardware") or ""
+    flags = set((fields.get("flags") or fields.get("Features") or "").split())  # x86: flags; arm: Features
+    ids = (("family", "cpu family"), ("model", "model"), ("stepping", "stepping"))
+    parts = [f"{label} {fields[key]}" for label, key in ids if key in fields]
+    isa = next((label for flag, label in _VECTOR_ISA if flag in flags), None)
+    detail = ", ".join(parts + ([isa] if isa else []))
+    return f"{name} ({detail})" if name and detail else name or detail
+
+
 def machine_description() -> str:
-    """One line: CPU model, core count, memory, OS, and the GPU when torch sees one."""
+    """One line: CPU (model name, family / model / stepping, widest vector ISA), core count, memory, OS, and the
+    GPU when torch sees one."""
     cpu = platform.processor() or platform.machine()
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
+            cpu = cpu_description(f.read()) or cpu
     except OSError:
         pass
     mem = ""
