@@ -17,6 +17,7 @@ comparison name different machines is flagged.
 from __future__ import annotations
 
 import argparse
+import datetime as _dt
 import sys
 from pathlib import Path
 
@@ -119,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         help=f"comparisons (default: {' '.join(DEFAULT_PAIRS)})",
     )
     p.add_argument("--json", type=Path, help="also write every row here")
+    p.add_argument("--markdown", type=Path, help="also write the table here, headed by the command and the date")
     a = p.parse_args(argv)
     for f in a.folders:
         if not (f / EPISODES).is_file():
@@ -129,7 +131,15 @@ def main(argv: list[str] | None = None) -> int:
         rows = pool(a.folders, a.pairs)
     except ValueError as e:
         p.error(str(e))
-    print(render(rows, a.folders))
+    table = render(rows, a.folders)
+    print(table)
+    if a.markdown:
+        date = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+        command = " ".join(["python scripts/pool_blocks.py", *(argv if argv is not None else sys.argv[1:])])
+        head = f"# Paired comparisons pooled over {len(a.folders)} folder(s)\n\nGenerated {date} by `{command}`.\n"
+        note = "Every pair is formed inside one folder (one machine); the bootstrap resamples pairs within each task.\n"
+        a.markdown.parent.mkdir(parents=True, exist_ok=True)
+        a.markdown.write_text(f"{head}\n{note}\n{table}\n")
     if a.json:
         write_json(a.json, {"folders": [str(f) for f in a.folders], "rows": rows})
     return 0

@@ -35,8 +35,10 @@ def test_pools_two_machines_and_names_them(tmp_path, capsys):
         b, [_rec("base", 0, i, i == 4, "epyc") for i in (4, 5)] + [_rec("stage", 0, i, 0, "epyc") for i in (0, 4, 5)]
     )
     out = tmp_path / "pool.json"
-    assert pool_blocks.main([str(a), str(b), "--pairs", "base:stage", "--json", str(out)]) == 0
+    md = tmp_path / "pooled.md"
+    assert pool_blocks.main([str(a), str(b), "--pairs", "base:stage", "--json", str(out), "--markdown", str(md)]) == 0
     text = capsys.readouterr().out
+    assert text.strip() in md.read_text() and "--pairs base:stage" in md.read_text()
     assert "| stage vs base | 6 (4 + 2) | 3 vs 1 | +33.3 [" in text
     assert "| 3 / 1 |" in text
     assert f"folder 1, {a}: xeon" in text and f"folder 2, {b}: epyc" in text
