@@ -103,3 +103,23 @@ mapvla report --main results/libero10x16/lr3e-4/eval --library artifacts/memory-
   --prompt-losses results/libero10x16/lr3e-4/prompt_losses_fresh.json --out results/libero10x16/lr3e-4/report
 # the same base on the two machines, episode by episode (19 of 100 successes differ: docs/experiments.md)
 python scripts/compare_evals.py $R/eval/main $R/eval/lr3e4 --variants base
+
+# 2026-12-23: another host with the same model name ("AMD EPYC"; /proc/cpuinfo: family 26, model 2, stepping 1,
+# AVX-512; about 2x faster per episode). Its records part from the 2026-12-22 host's at query 0 (a rerun of the
+# base on init 0-9), so it is its own folder: the base on init 0-19, the universal prompt on 0-19, and every other
+# arm on 10-19, one request per mode (2 workers, nice 5, nothing else on the cores but a few seconds of targeted
+# pytest and ruff; 16-22 min per 100 episodes). Committed as results/libero10x16/lr3e-4/eval-b/. (The universal
+# mode of init 0-9 ran first, into a copy of the 2026-12-22 folder; its 100 records were moved here once the
+# rerun of the base showed the two hosts differ.)
+for spec in "universal 0" "base 0" "base 10" "mapvla 10" "stage 10" "task 10" "universal 10"; do
+  set -- $spec
+  mapvla evaluate --policy artifacts/pi0tiny-libero10x16/checkpoint --library artifacts/memory-libero10x16-lr3e-4 \
+    --modes $1 --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.first_trial $2 --protocol.trials 10 \
+    --protocol.seeds 7 --workers 2 --out $R/eval/lr3e4-b
+done
+python scripts/compare_evals.py results/libero10x16/lr3e-4/eval $R/eval/lr3e4-b --variants base   # 100 of 100 part at query 0
+mapvla report --main results/libero10x16/lr3e-4/eval-b --library artifacts/memory-libero10x16-lr3e-4 \
+  --prompt-losses results/libero10x16/lr3e-4/prompt_losses_fresh.json --out results/libero10x16/lr3e-4/report-b
+# the two hosts' folders pooled, every pair inside its own folder (200 pairs per rung)
+python scripts/pool_blocks.py results/libero10x16/lr3e-4/eval results/libero10x16/lr3e-4/eval-b \
+  --json results/libero10x16/lr3e-4/pooled.json --markdown results/libero10x16/lr3e-4/pooled.md
