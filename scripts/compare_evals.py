@@ -55,7 +55,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"B {a.b}: {_where([e for e in eb if (e['variant'], e['task'], e['seed'], e['trial']) in keys])}")
     s = drift_summary(drifts)
     print(
-        f"{s['common']} common episodes: {s['identical']} identical, {s['outcome_differs']} with another outcome "
+        f"{s['common']} common episodes: {s['identical']} identical, {s['same_outcome_only']} with the same outcome "
+        f"and no per-query value to compare, {s['outcome_differs']} with another outcome "
         f"(success differs in {s['success_differs']}; successes A {s['successes'][0]}, B {s['successes'][1]})"
     )
     if s["outcome_only"]:
@@ -65,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     if s["first_query_median"] is not None:
         print(
-            f"episodes that part: {s['common'] - s['identical']}, at query 0 in {s['parted_at_query_0']}; first "
+            f"episodes that part: {s['parted']}, at query 0 in {s['parted_at_query_0']}; first "
             f"differing query median {s['first_query_median']}; relative difference there median "
             f"{_g(s['relative_at_first_median'])}, max {_g(s['relative_at_first_max'])}"
         )

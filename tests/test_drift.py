@@ -127,4 +127,7 @@ def test_a_field_only_one_side_logged_is_not_a_parting():
     del b_old["chunk_sum"]
     (base,) = compare_episodes([b_old], [b_new])
     assert base.identical and base.values_compared == 0
-    assert drift_summary([same, base])["outcome_only"] == 1
+    s = drift_summary([same, base])
+    assert s["outcome_only"] == 1
+    # the base pair agrees in all it could compare, its outcome: not counted as an identical run
+    assert (s["identical"], s["same_outcome_only"], s["parted"]) == (1, 1, 0)

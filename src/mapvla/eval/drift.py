@@ -74,12 +74,17 @@ def compare_episodes(a: list[dict], b: list[dict]) -> list[EpisodeDrift]:
 
 
 def drift_summary(drifts: list[EpisodeDrift]) -> dict:
-    """Counts over the common episodes: identical, outcome differs, and the first differing query's spread."""
+    """Counts over the common episodes: identical, outcome differs, and the first differing query's spread.
+
+    ``identical`` counts only episodes with per-query values compared: two records that logged none (base records
+    older than ``chunk_sum``) and agree in outcome are ``same_outcome_only``, not evidence of an identical run."""
     parted = [d for d in drifts if d.first_query is not None]
     rels = sorted(d.relative for d in parted if d.relative is not None)
     return {
         "common": len(drifts),
-        "identical": sum(d.identical for d in drifts),
+        "identical": sum(d.identical and d.values_compared > 0 for d in drifts),
+        "same_outcome_only": sum(d.identical and d.values_compared == 0 for d in drifts),
+        "parted": len(parted),
         "outcome_only": sum(d.values_compared == 0 for d in drifts),
         "outcome_differs": sum(d.outcome_differs for d in drifts),
         "success_differs": sum(d.success[0] != d.success[1] for d in drifts),
