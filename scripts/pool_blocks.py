@@ -53,7 +53,7 @@ def block_machines(eps: list[dict], baseline: str, variant: str) -> list[str]:
 
 def pool(folders: list[Path], pairs: list[tuple[str, str]]) -> list[dict]:
     """One row per comparison: the pooled figures, the pairs per folder and each folder's machines."""
-    blocks = {str(f): [e for e in read_episodes(f / EPISODES)] for f in folders}
+    blocks = {str(f): read_episodes(f / EPISODES) for f in folders}
     rows = []
     for baseline, variant in pairs:
         c, counts = compare_pooled(blocks, baseline, variant)
