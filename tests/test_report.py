@@ -373,3 +373,35 @@ def test_paired_rows_say_when_the_two_sides_ran_on_different_machines(tmp_path):
     _write(tmp_path / "same", _episodes())
     write_report(tmp_path / "report2", {"main": tmp_path / "same"}, "pytest")
     assert "Sides that ran on different" not in (tmp_path / "report2" / "report.md").read_text()
+
+
+def test_perturbations_are_pooled_pair_by_pair_and_the_section_names_its_library(tmp_path):
+    # smudge: MAP-VLA wins 3 more of 20 pairs; cold: 2 more; pooled 5 of 40 pairs, each pair inside its perturbation
+    eps = []
+    for p, gain in (("smudge", 3), ("cold", 2)):
+        for task in (0, 1):
+            for trial in range(10):
+                eps.append(dict(variant=f"base@{p}", task=task, seed=7, trial=trial, success=trial < 4))
+                wins = 4 + gain if task == 0 else 4
+                eps.append(dict(variant=f"mapvla@{p}", task=task, seed=7, trial=trial, success=trial < wins))
+    _write(tmp_path / "pert", eps)
+    variants = [
+        dict(name=f"{m}@{p}", policy="ck", mode=m, library="lib-a" if m == "mapvla" else None)
+        for p in ("smudge", "cold")
+        for m in ("base", "mapvla")
+    ]
+    (tmp_path / "pert" / "protocol.json").write_text(json.dumps({"variants": variants}))
+    data = write_report(tmp_path / "report", {"perturbations": tmp_path / "pert"}, "pytest")
+    pooled = data["paired_perturbations"]["pooled"]
+    assert pooled["pairs"] == 40 and pooled["improved"] == 5 and pooled["worsened"] == 0
+    assert pooled["perturbations"] == ["smudge", "cold"]
+    assert pooled["difference"] == pytest.approx(5 / 40)
+    section = (tmp_path / "report" / "report.md").read_text().split("## 3. Visual perturbations")[1]
+    assert "| MAP-VLA vs base, 2 perturbations pooled | 40 |" in section
+    assert "memory `lib-a` (mapvla@smudge, mapvla@cold)" in section
+    assert "policy `ck`, no memory (base@smudge, base@cold)" in section
+    # one perturbation alone has no pooled row
+    _write(tmp_path / "one", [e for e in eps if e["variant"].endswith("@cold")])
+    data = write_report(tmp_path / "r1", {"perturbations": tmp_path / "one"}, "pytest")
+    assert "pooled" not in data["paired_perturbations"]
+    assert "pooled" not in (tmp_path / "r1" / "report.md").read_text()

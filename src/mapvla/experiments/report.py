@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from mapvla.eval.runner import Cell, read_episodes, summarize, variant_mean
-from mapvla.eval.stats import compare_variants, pairs_for_power, wilson
+from mapvla.eval.stats import compare_pairs, compare_variants, paired_outcomes, pairs_for_power, wilson
 from mapvla.shared.errors import InputError
 from mapvla.shared.io import write_json
 from mapvla.shared.provenance import machine_description
@@ -79,6 +79,44 @@ def _protocol_line(sec: Section, variants: list[str] | None = None) -> str:
         "Brackets: 95% Wilson interval over the episodes; ± (only with several seeds): standard deviation "
         "across seeds of the per-seed success rate.*"
     )
+
+
+def _paragraph(text: str) -> list[str]:
+    """``text`` and a blank line, or nothing for an empty text."""
+    return [text, ""] if text else []
+
+
+def models_line(sec: Section, variants: list[str] | None = None) -> str:
+    """Which policy checkpoint and which memory library the section's variants (default: all) ran with, from
+    the folder's ``protocol.json`` (a report can join sections evaluated with different libraries)."""
+    groups: dict[tuple[str, str | None], list[str]] = {}
+    for v in sec.protocol.get("variants", []):
+        if v.get("name") in sec.cells and (variants is None or v["name"] in variants):
+            groups.setdefault((v.get("policy") or "?", v.get("library")), []).append(v["name"])
+    if not groups:
+        return ""
+    parts = []
+    for (policy, library), names in groups.items():
+        memory = f"memory `{library}`" if library else "no memory"
+        parts.append(f"policy `{policy}`, {memory} ({', '.join(names)})")
+    return f"*Models: {'; '.join(parts)}.*"
+
+
+def pooled_perturbation_pairs(sec: Section, perturbations: tuple[str, ...] = PERTURBATIONS):
+    """Base vs MAP-VLA over every perturbation together: one pair per (task, init state, seed, perturbation),
+    each formed inside its perturbation (``base@p`` with ``mapvla@p``); ``None`` without pairs."""
+    pooled: dict[tuple, tuple[bool, bool]] = {}
+    unpaired = 0
+    names = []
+    for p in perturbations:
+        pairs, u = paired_outcomes(sec.episodes, f"base@{p}", f"mapvla@{p}")
+        if pairs:
+            names.append(p)
+        unpaired += u
+        # the task stays the key's first field: the bootstrap resamples within each task
+        pooled.update({(*k, p): v for k, v in pairs.items()})
+    c = compare_pairs(pooled, "base@pooled", "mapvla@pooled", unpaired=unpaired)
+    return c, names
 
 
 def block_rows(sec: Section, base: str, var: str, labels: dict[str, str], size: int = 10) -> tuple[str, dict]:
@@ -789,6 +827,7 @@ def write_report(
         sec = loaded["main"]
         md = blocks.setdefault(1, [])
         md += ["## 1. Main result: base policy vs MAP-VLA", "", _protocol_line(sec), ""]
+        md += _paragraph(models_line(sec, ["base", "mapvla"]))
         md += [task_table(sec, ["base", "mapvla"], ABLATION_LABELS), ""]
         paired_md, paired = paired_rows(sec, [("base", "mapvla")], ABLATION_LABELS)
         if paired_md:
@@ -976,7 +1015,7 @@ def write_report(
     if "perturbations" in loaded:
         sec = loaded["perturbations"]
         md = blocks.setdefault(3, [])
-        md += ["## 3. Visual perturbations", "", _protocol_line(sec), ""]
+        md += ["## 3. Visual perturbations", "", _protocol_line(sec), "", *_paragraph(models_line(sec))]
         rows = ["| Perturbation | Base | MAP-VLA | abs. gain | rel. gain |", "|---|---|---|---|---|"]
         for p in PERTURBATIONS:
             b, m = sec.cells.get(f"base@{p}"), sec.cells.get(f"mapvla@{p}")
@@ -991,6 +1030,19 @@ def write_report(
         md += ["\n".join(rows), ""]
         md += [perturbation_cameras_note([p for p in PERTURBATIONS if f"base@{p}" in sec.cells]), ""]
         pp_md, pp = paired_rows(sec, [(f"base@{p}", f"mapvla@{p}") for p in PERTURBATIONS])
+        pooled, pooled_names = pooled_perturbation_pairs(sec)
+        if pp_md and pooled is not None and len(pooled_names) > 1:
+            # one perturbation's pairs (50 at 10 tasks x 5 init states) resolve only large effects; pooled over
+            # the perturbations, the same pairs ask whether the memory helps under visual change at all
+            label = f"MAP-VLA vs base, {len(pooled_names)} perturbations pooled"
+            row = f"| {label} | {_comparison_cells(pooled, bold=True)}"
+            table, _, note = pp_md.partition("\n\n")
+            pp_md = table + "\n" + row + "\n\n" + note
+            pp_md += (
+                "\n\n*Pooled: every pair of every perturbation above, one pair per (task, init state, seed, "
+                "perturbation); the bootstrap resamples them within each task.*"
+            )
+            pp["pooled"] = dict(pooled.to_dict(), perturbations=pooled_names)
         if pp_md:
             md += [pp_md, ""]
         data["paired_perturbations"] = pp
@@ -1002,7 +1054,7 @@ def write_report(
     if "fewshot" in loaded:
         sec = loaded["fewshot"]
         md = blocks.setdefault(4, [])
-        md += ["## 4. Few-shot", "", _protocol_line(sec), ""]
+        md += ["## 4. Few-shot", "", _protocol_line(sec), "", *_paragraph(models_line(sec))]
         md += ["Base policy trained, and memory built, from only N demonstrations per task.", ""]
         names = [v for v in sorted(sec.cells)]
         md += [summary_table(sec, names), "", task_table(sec, names), ""]
