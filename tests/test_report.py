@@ -405,3 +405,17 @@ def test_perturbations_are_pooled_pair_by_pair_and_the_section_names_its_library
     data = write_report(tmp_path / "r1", {"perturbations": tmp_path / "one"}, "pytest")
     assert "pooled" not in data["paired_perturbations"]
     assert "pooled" not in (tmp_path / "r1" / "report.md").read_text()
+
+
+def test_fewshot_variants_pair_with_the_base_trained_on_the_same_demos(tmp_path):
+    eps = []
+    for n, wins in ((10, 3), (20, 5)):
+        for trial in range(10):
+            eps.append(dict(variant=f"base@{n}shot", task=0, seed=7, trial=trial, success=trial < 2))
+            eps.append(dict(variant=f"mapvla@{n}shot", task=0, seed=7, trial=trial, success=trial < wins))
+    _write(tmp_path / "fs", eps)
+    data = write_report(tmp_path / "report", {"fewshot": tmp_path / "fs"}, "pytest")
+    fs = data["paired_fewshot"]
+    assert sorted(fs) == ["mapvla@10shot vs base@10shot", "mapvla@20shot vs base@20shot"]
+    assert fs["mapvla@10shot vs base@10shot"]["improved"] == 1
+    assert fs["mapvla@20shot vs base@20shot"]["difference"] == pytest.approx(0.3)

@@ -119,6 +119,20 @@ def pooled_perturbation_pairs(sec: Section, perturbations: tuple[str, ...] = PER
     return c, names
 
 
+def fewshot_pairs(names: list[str]) -> list[tuple[str, str]]:
+    """Each few-shot variant against the base trained on the same demonstrations: ``mapvla@10shot`` with
+    ``base@10shot`` (what ``mapvla run`` names them); a variant without a suffix against ``base``."""
+    pairs = []
+    for v in names:
+        mode, at, suffix = v.partition("@")
+        if mode == "base":
+            continue
+        baseline = f"base@{suffix}" if at else "base"
+        if baseline in names:
+            pairs.append((baseline, v))
+    return pairs
+
+
 def block_rows(sec: Section, base: str, var: str, labels: dict[str, str], size: int = 10) -> tuple[str, dict]:
     """The paired comparison on each block of ``size`` consecutive init states (0-9, 10-19, ...): whether
     the difference holds across the slices a folder was extended by. Empty with fewer than two blocks."""
@@ -1058,7 +1072,7 @@ def write_report(
         md += ["Base policy trained, and memory built, from only N demonstrations per task.", ""]
         names = [v for v in sorted(sec.cells)]
         md += [summary_table(sec, names), "", task_table(sec, names), ""]
-        fs_md, fs = paired_rows(sec, [("base", v) for v in names if v != "base" and "base" in names], ABLATION_LABELS)
+        fs_md, fs = paired_rows(sec, fewshot_pairs(names), ABLATION_LABELS)
         if fs_md:
             md += [fs_md, ""]
         data["paired_fewshot"] = fs
