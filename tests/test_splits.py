@@ -68,3 +68,78 @@ def test_too_few_demos_is_a_clear_error():
         split_episodes(metas, -1)
     with pytest.raises(SplitError, match="appears twice"):
         split_episodes([M(0, 0, 0), M(0, 0, 0)], 0)
+
+
+class FakeDataset:
+    """What training_split reads of a dataset: episode metadata, and a task's episodes in dataset order."""
+
+    root = "fake"
+
+    def __init__(self, metas):
+        self.metas = metas
+
+    def iter_meta(self):
+        return iter(self.metas)
+
+    def episodes_for_task(self, task_id):
+        return sorted(m.episode_index for m in self.metas if m.task_id == task_id)
+
+
+@st.composite
+def fewshot_cases(draw):
+    n_tasks = draw(st.integers(1, 4))
+    counts = draw(st.lists(st.integers(2, 9), min_size=n_tasks, max_size=n_tasks))
+    tasks_in_order = [t for t, c in enumerate(counts) for _ in range(c)]
+    order = draw(st.permutations(tasks_in_order))  # tasks interleaved in dataset order
+    metas = [M(i, t, t) for i, t in enumerate(order)]
+    hold = draw(st.integers(0, 1))
+    per_task = draw(st.integers(1, 9))
+    return metas, hold, per_task
+
+
+@settings(max_examples=200, deadline=None)
+@given(fewshot_cases())
+def test_fewshot_split_takes_the_first_n_training_demos_and_keeps_the_heldout_ones(case):
+    from mapvla.experiments.pipeline import training_split
+
+    metas, hold, per_task = case
+    tasks = tuple(sorted({m.task_id for m in metas}))
+    ds = FakeDataset(metas)
+    full_train, full_held = brute(metas, hold)
+    short = min(sum(1 for i in full_train if metas[i].task_id == t) for t in tasks)
+    if per_task > short:
+        with pytest.raises(SplitError, match=f"{per_task} demos per task asked"):
+            training_split(ds, tasks, per_task, hold)
+        return
+    split = training_split(ds, tasks, per_task, hold)
+    # brute force: per task, its training demos in dataset order, the first per_task of them
+    want = sorted(i for t in tasks for i in [j for j in full_train if metas[j].task_id == t][:per_task])
+    assert list(split.train_ids) == want
+    assert list(split.heldout_ids) == full_held  # the few-shot run is measured on the full run's held-out demos
+    assert not set(split.train_ids) & set(split.heldout_ids)
+
+
+def test_fewshot_counts_are_checked():
+    from mapvla.experiments.pipeline import training_split
+
+    ds = FakeDataset([M(i, 0, 0) for i in range(5)])
+    for bad in (0, -1, True, 2.0):
+        with pytest.raises(SplitError, match="demos per task must be an integer >= 1"):
+            training_split(ds, (0,), bad, 1)
+
+
+def test_a_run_refuses_a_fewshot_count_the_dataset_cannot_give_before_any_work(tmp_path, monkeypatch):
+    import mapvla.data.lerobot as lerobot_data
+    from mapvla.experiments import pipeline
+
+    ds = FakeDataset([M(i, t, t) for t in (0, 1) for i in range(t * 16, t * 16 + 16)])
+    monkeypatch.setattr(pipeline, "ensure_dataset", lambda cfg: "fake")
+    monkeypatch.setattr(lerobot_data, "open_dataset", lambda root: ds)
+
+    def no_work(*a, **k):
+        raise AssertionError("work started before the few-shot count was checked")
+
+    monkeypatch.setattr(pipeline, "ensure_policy", no_work)
+    cfg = pipeline.RunConfig(workdir=str(tmp_path / "w"), tasks=(0, 1), holdout_per_task=2, fewshot=(10, 15))
+    with pytest.raises(SplitError, match="15 demos per task asked, task 0 has 14 for training"):
+        pipeline.run(cfg)

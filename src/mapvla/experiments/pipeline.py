@@ -162,14 +162,25 @@ def training_split(dataset, tasks: tuple[int, ...], per_task: int | None, holdou
     The held-out demos are fixed per task (the last ``holdout_per_task`` in dataset order, see
     :func:`mapvla.experiments.splits.split_episodes`), whatever ``per_task`` is: a few-shot run (the first
     ``per_task`` of the remaining demos) is measured on the same held-out demos as the full run."""
-    from mapvla.experiments.splits import split_episodes
+    from mapvla.experiments.splits import SplitError, split_episodes
 
     wanted = set(select_episodes(dataset, tasks, None))
     split = split_episodes([m for m in dataset.iter_meta() if m.episode_index in wanted], holdout_per_task)
     if per_task is not None:
+        if isinstance(per_task, bool) or not isinstance(per_task, int) or per_task < 1:
+            raise SplitError(f"demos per task must be an integer >= 1, got {per_task!r}")
         train = set(split.train_ids)
-        keep = [i for t in tasks for i in [j for j in dataset.episodes_for_task(task_id=t) if j in train][:per_task]]
-        split = dataclasses.replace(split, train_ids=tuple(keep))
+        keep = []
+        for t in tasks:
+            ids = [j for j in dataset.episodes_for_task(task_id=t) if j in train]
+            if len(ids) < per_task:
+                # taking fewer would label a 14-demo base "20-shot"
+                raise SplitError(
+                    f"{dataset.root}: {per_task} demos per task asked, task {t} has {len(ids)} for training "
+                    f"({len(ids) + holdout_per_task} minus {holdout_per_task} held out); collect more or ask fewer"
+                )
+            keep += ids[:per_task]
+        split = dataclasses.replace(split, train_ids=tuple(sorted(keep)))
     return split
 
 
@@ -251,6 +262,10 @@ def run(cfg: RunConfig, command: str | None = None) -> dict:
         from mapvla.data.lerobot import open_dataset
 
         dataset = open_dataset(ensure_dataset(cfg))
+        if "fewshot" in cfg.experiments:
+            # checked now, not after the main experiment's hours of evaluation
+            for n in cfg.fewshot:
+                training_split(dataset, cfg.tasks, n, cfg.holdout_per_task)
     policy_ck = Path(cfg.policy_checkpoint) if cfg.policy_checkpoint else ensure_policy(cfg, dataset, work / "policy")
     library = Path(cfg.library) if cfg.library else ensure_library(cfg, dataset, policy_ck, work / "memory")
     sections: dict[str, Path] = {}
