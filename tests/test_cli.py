@@ -146,6 +146,22 @@ def test_report_checks_prompt_loss_files_before_the_library_diagnostics(tmp_path
     assert not (tmp_path / "r").exists()
 
 
+def test_report_checks_ablation_blocks_before_the_library_diagnostics(tmp_path, capsys, monkeypatch):
+    import mapvla.experiments.diagnostics as diagnostics
+
+    def no_work(*a, **k):
+        raise AssertionError("the library's diagnostics ran before the bad folder was refused")
+
+    monkeypatch.setattr(diagnostics, "library_report_extras", no_work)
+    missing = tmp_path / "no-such-eval"
+    with pytest.raises(SystemExit) as e:
+        main(["report", "--library", LIBRARY, "--ablation-blocks", str(missing), "--out", str(tmp_path / "r")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and str(missing) in err and "no episodes.jsonl" in err
+    assert not (tmp_path / "r").exists()
+
+
 def test_a_tag_names_the_memory_mode_variants_only():
     a = evaluate_args(
         "--policy", POLICY, "--library", LIBRARY, "--modes", "base", "stage", "mapvla",

@@ -419,3 +419,54 @@ def test_fewshot_variants_pair_with_the_base_trained_on_the_same_demos(tmp_path)
     assert sorted(fs) == ["mapvla@10shot vs base@10shot", "mapvla@20shot vs base@20shot"]
     assert fs["mapvla@10shot vs base@10shot"]["improved"] == 1
     assert fs["mapvla@20shot vs base@20shot"]["difference"] == pytest.approx(0.3)
+
+
+def _ladder_block(trials, machine, wins):
+    return [
+        dict(variant=v, task=0, seed=7, trial=t, success=t - trials[0] < wins[v], machine=machine)
+        for v in wins
+        for t in trials
+    ]
+
+
+def test_an_ablation_in_blocks_is_pooled_pair_by_pair_in_section_two(tmp_path):
+    wins = {"base": 2, "universal": 3, "task": 4, "stage": 5, "mapvla": 6}
+    _write(tmp_path / "a", _ladder_block(range(0, 10), "xeon", wins))
+    # the second machine reran init 0-9 of the base and universal prompt: pairs inside b, never across
+    _write(
+        tmp_path / "b",
+        _ladder_block(range(10, 20), "epyc", wins) + _ladder_block(range(0, 10), "epyc", {"base": 1, "universal": 1}),
+    )
+    with pytest.raises(Exception, match="is paired in both"):
+        write_report(tmp_path / "r0", {}, "pytest", ablation_blocks=[tmp_path / "a", tmp_path / "b"])
+    # drop folder a's universal episodes: universal vs base pairs only inside b (init 0-19)
+    a = [e for e in _ladder_block(range(0, 10), "xeon", wins) if e["variant"] != "universal"]
+    (tmp_path / "a" / "episodes.jsonl").unlink()
+    (tmp_path / "a").rmdir()
+    _write(tmp_path / "a", a)
+    data = write_report(
+        tmp_path / "r", {"main": tmp_path / "a"}, "pytest", ablation_blocks=[tmp_path / "a", tmp_path / "b"]
+    )
+    rows = {f"{r['variant']} vs {r['baseline']}": r for r in data["pooled_ablation"]["rows"]}
+    assert rows["universal vs base"]["pairs_per_folder"] == {str(tmp_path / "a"): 0, str(tmp_path / "b"): 20}
+    assert rows["stage vs base"]["comparison"]["pairs"] == 20
+    assert rows["stage vs base"]["comparison"]["improved"] == 6  # 3 per folder
+    # base 0-9 of folder b (1 win) pairs with b's universal 0-9 (1 win); base 10-19 (2) with universal 10-19 (3)
+    assert rows["universal vs base"]["comparison"]["improved"] == 1
+    md = (tmp_path / "r" / "report.md").read_text()
+    section = md.split("## 2. Ablation")[1].split("## 3.")[0]
+    assert "### The ablation pooled over 2 folder(s), one machine each" in section
+    assert "| Stage prompt vs Base VLA | 20 (10 + 10) | 10 vs 4 |" in section
+    assert f"folder 2, {tmp_path / 'b'}: epyc" in section
+    assert "WARNING" not in section
+
+
+def test_ablation_blocks_are_checked_before_any_work(tmp_path):
+    from mapvla.shared.errors import InputError
+
+    _write(tmp_path / "a", _ladder_block(range(0, 2), "m", {"base": 1, "stage": 2}))
+    with pytest.raises(InputError, match="no episodes.jsonl"):
+        write_report(tmp_path / "r", {}, "pytest", ablation_blocks=[tmp_path / "a", tmp_path / "nope"])
+    with pytest.raises(InputError, match="given twice"):
+        write_report(tmp_path / "r", {}, "pytest", ablation_blocks=[tmp_path / "a", tmp_path / "a"])
+    assert not (tmp_path / "r").exists()

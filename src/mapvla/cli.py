@@ -195,11 +195,13 @@ def cmd_evaluate(a: argparse.Namespace) -> None:
 
 
 def cmd_report(a: argparse.Namespace) -> None:
-    from mapvla.experiments.report import load_prompt_losses, write_report
+    from mapvla.experiments.report import check_blocks, load_prompt_losses, write_report
 
     sections = {k: getattr(a, k) for k in ("main", "perturbations", "fewshot") if getattr(a, k)}
     # checked before the library's diagnostics run (they take a while)
     losses = [load_prompt_losses(f) for f in a.prompt_losses or []]
+    if a.ablation_blocks:
+        check_blocks(a.ablation_blocks)
     extra = {}
     if a.library:
         from mapvla.experiments.diagnostics import library_report_extras
@@ -207,7 +209,7 @@ def cmd_report(a: argparse.Namespace) -> None:
         extra = library_report_extras(a.library)
     if losses:
         extra["prompt_losses"] = losses
-    write_report(a.out, sections, a.command_line, extra=extra)
+    write_report(a.out, sections, a.command_line, extra=extra, ablation_blocks=a.ablation_blocks)
     print(f"report: {Path(a.out) / 'report.md'}")
 
 
@@ -486,6 +488,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--perturbations")
     s.add_argument("--fewshot")
     s.add_argument("--library", help="memory library: adds its segmentation and retrieval diagnostics")
+    s.add_argument(
+        "--ablation-blocks",
+        nargs="+",
+        metavar="FOLDER",
+        help="one more ablation evaluated in blocks, one folder per machine: its ladder pooled pair by pair, each "
+        "pair inside its folder (section 2)",
+    )
     s.add_argument(
         "--prompt-losses",
         nargs="+",

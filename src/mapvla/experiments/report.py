@@ -16,6 +16,7 @@ import numpy as np
 
 from mapvla.eval.runner import Cell, read_episodes, summarize, variant_mean
 from mapvla.eval.stats import compare_pairs, compare_variants, paired_outcomes, pairs_for_power, wilson
+from mapvla.experiments.pooling import episode_machine
 from mapvla.shared.errors import InputError
 from mapvla.shared.io import write_json
 from mapvla.shared.provenance import machine_description
@@ -353,14 +354,6 @@ def paired_rows(sec: Section, pairs: list[tuple[str, str]], labels: dict[str, st
             "by floating-point rounding across CPUs), so their pairing is looser than same-machine pairs.*"
         )
     return ("\n".join(rows) + "\n\n" + note) if out else "", out
-
-
-UNRECORDED = "unrecorded"
-
-
-def episode_machine(episode: dict) -> str:
-    """The machine an episode record names (``unrecorded`` for records older than the field)."""
-    return episode.get("machine") or UNRECORDED
 
 
 def variant_machines(episodes: list[dict], variant: str) -> list[str]:
@@ -812,17 +805,78 @@ MISSING_SECTIONS = (
 )
 
 
+def check_blocks(folders: list[str | os.PathLike]) -> dict[str, list[dict]]:
+    """The records of each block folder, refusing a folder without records or one given twice (before any
+    work starts)."""
+    from mapvla.experiments.pooling import read_blocks
+
+    names = [str(f) for f in folders]
+    if len(set(names)) != len(names):
+        raise InputError("--ablation-blocks: a folder is given twice (its pairs would count twice)")
+    for f in folders:
+        if not (Path(f) / "episodes.jsonl").is_file():
+            raise InputError(f"--ablation-blocks: {f}: no episodes.jsonl (not an evaluation folder)")
+    return read_blocks(folders)
+
+
+def _folder_models(folder: str) -> str:
+    p = Path(folder) / "protocol.json"
+    if not p.is_file():
+        return ""
+    proto = json.loads(p.read_text(encoding="utf-8"))
+    cells = {v.get("name"): {} for v in proto.get("variants", [])}
+    return models_line(Section(folder, proto, cells), None)
+
+
+def pooled_ablation_markdown(blocks: dict[str, list[dict]]) -> tuple[str, dict]:
+    """The ablation's ladder over several folders, one per machine, every pair formed inside its folder
+    (:mod:`mapvla.experiments.pooling`), with the pairs each step would need."""
+    from mapvla.experiments.pooling import LADDER_PAIRS, pool, render
+
+    try:
+        rows = pool(blocks, LADDER_PAIRS)
+    except ValueError as e:
+        raise InputError(f"--ablation-blocks: {e}") from None
+    folders = list(blocks)
+    comparisons = {f"{r['variant']} vs {r['baseline']}": r["comparison"] for r in rows if r["comparison"]}
+    pw_md, pw = power_markdown(comparisons, ABLATION_LABELS)
+    lines = [
+        f"### The ablation pooled over {len(folders)} folder(s), one machine each",
+        "",
+        "*Every pair is formed inside one folder (the same machine, so the two episodes of a pair part only by the "
+        "variant); the bootstrap resamples pairs within each task. Pairs per folder in brackets, in the order of "
+        "the folders below.*",
+        "",
+    ]
+    for i, f in enumerate(folders):
+        cov = _coverage([e for e in blocks[f] if e.get("variant") in ABLATION])
+        models = _folder_models(f)
+        lines.append(
+            f"- folder {i + 1}, `{f}`: tasks {cov[0]}, init states {cov[1][0]}-{cov[1][-1]}, seeds {cov[2]}"
+            + (f"; {models.strip('*')}" if models else "")
+            if cov[1]
+            else f"- folder {i + 1}, `{f}`: no ablation episodes"
+        )
+    lines += ["", render(rows, folders, ABLATION_LABELS), ""]
+    if pw_md:
+        lines += [pw_md, ""]
+    return "\n".join(lines).rstrip(), {"folders": folders, "rows": rows, "power": pw}
+
+
 def write_report(
     out_dir: str | os.PathLike,
     sections: dict[str, str | os.PathLike],
     command: str,
     extra: dict | None = None,
     two_part_tasks: tuple[int, ...] = (0, 1, 2, 3, 4, 6, 7, 9),
+    ablation_blocks: list[str | os.PathLike] | None = None,
 ) -> dict:
     """Write ``report.md``, ``experiment.json`` and plots into ``out_dir`` from evaluation folders.
 
     ``sections`` maps a section name (``main``, ``perturbations``, ``fewshot``) to its evaluation folder.
+    ``ablation_blocks``: folders of one more ablation, one per machine (:func:`pooled_ablation_markdown`).
     """
+    pooled_blocks = check_blocks(ablation_blocks) if ablation_blocks else None
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     loaded = {k: s for k, s in ((k, load_section(k, f)) for k, f in sections.items()) if s is not None}
@@ -1025,6 +1079,12 @@ def write_report(
         data["latency"] = lat
         data["alpha"] = al
         data["stage_jumps"] = jumps
+
+    if pooled_blocks:
+        md = blocks.setdefault(2, ["## 2. Ablation", ""])
+        pooled_md, pooled = pooled_ablation_markdown(pooled_blocks)
+        md += [pooled_md, ""]
+        data["pooled_ablation"] = pooled
 
     if "perturbations" in loaded:
         sec = loaded["perturbations"]

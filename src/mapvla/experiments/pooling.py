@@ -1,0 +1,109 @@
+"""Paired comparisons pooled over evaluation folders that ran on different machines, every pair formed inside
+its own folder.
+
+Across CPUs the same (task, init state, seed) is not the same rollout (rounding enters at the first policy query
+and grows; docs/experiments.md, "Reproducibility across machines"), so a pair is exact only when both of its
+episodes ran on one machine. An evaluation that outlives one machine is a set of blocks, one folder per machine;
+:func:`pool` pools their pairs (paired bootstrap stratified by task, exact McNemar,
+:func:`mapvla.eval.stats.compare_pooled`) without ever pairing an episode of one folder with one of another. A
+(task, init state, seed) paired in two folders is refused (it would count twice); a folder whose two arms of a
+comparison name different machines is flagged. Used by ``mapvla report --ablation-blocks`` and
+``scripts/pool_blocks.py``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+from mapvla.eval.runner import EPISODES, read_episodes
+from mapvla.eval.stats import compare_pooled, pair_key, paired_outcomes
+
+#: the ablation's rungs against the base, then each rung against the one below it
+LADDER_PAIRS: tuple[tuple[str, str], ...] = (
+    ("base", "universal"),
+    ("base", "task"),
+    ("base", "stage"),
+    ("base", "mapvla"),
+    ("universal", "task"),
+    ("task", "stage"),
+    ("stage", "mapvla"),
+)
+
+UNRECORDED = "unrecorded"
+
+
+def episode_machine(episode: Mapping) -> str:
+    """The machine an episode record names (``unrecorded`` for records older than the field)."""
+    return str(episode.get("machine") or UNRECORDED)
+
+
+def block_machines(eps: Sequence[Mapping], baseline: str, variant: str) -> list[str]:
+    """The machines the paired episodes of one folder ran on (both arms, only the episodes that pair)."""
+    pairs, _ = paired_outcomes(eps, baseline, variant)
+    return sorted({episode_machine(e) for e in eps if e.get("variant") in (baseline, variant) and pair_key(e) in pairs})
+
+
+def read_blocks(folders: Sequence[str | os.PathLike]) -> dict[str, list[dict]]:
+    """Each folder's episode records, by the folder's name as given."""
+    return {str(f): read_episodes(Path(f) / EPISODES) for f in folders}
+
+
+def pool(blocks: Mapping[str, Sequence[Mapping]], pairs: Sequence[tuple[str, str]]) -> list[dict]:
+    """One row per comparison (baseline, variant): the pooled figures, the pairs per folder and each folder's
+    machines. Raises ``ValueError`` when a (task, init state, seed) pairs in two folders."""
+    rows = []
+    for baseline, variant in pairs:
+        c, counts = compare_pooled(blocks, baseline, variant)
+        machines = {name: block_machines(eps, baseline, variant) for name, eps in blocks.items() if counts[name]}
+        rows.append(
+            {
+                "baseline": baseline,
+                "variant": variant,
+                "pairs_per_folder": counts,
+                "machines": machines,
+                "mixed_machines": [name for name, m in machines.items() if len(m) > 1],
+                "comparison": None if c is None else c.to_dict(),
+            }
+        )
+    return rows
+
+
+def _pts(x: float) -> str:
+    return f"{100 * x:+.1f}"
+
+
+def render(rows: list[dict], folders: Sequence[str], labels: Mapping[str, str] | None = None) -> str:
+    """The markdown table of :func:`pool`'s rows, then each folder's machines, then a warning for a folder whose
+    arms ran on more than one machine."""
+    labels = labels or {}
+    out = [
+        "| comparison | pairs (per folder) | success | difference [95% paired bootstrap] | better / worse "
+        "| McNemar p |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        c = r["comparison"]
+        name = f"{labels.get(r['variant'], r['variant'])} vs {labels.get(r['baseline'], r['baseline'])}"
+        per = " + ".join(str(r["pairs_per_folder"][str(f)]) for f in folders)
+        if c is None:
+            out.append(f"| {name} | 0 ({per}) | | no pairs | | |")
+            continue
+        n = c["pairs"]
+        out.append(
+            f"| {name} | {n} ({per}) | "
+            f"{round(c['variant_success'] * n)} vs {round(c['baseline_success'] * n)} | "
+            f"{_pts(c['difference'])} [{_pts(c['ci_low'])}, {_pts(c['ci_high'])}] | "
+            f"{c['improved']} / {c['worsened']} | {c['mcnemar_p']:.2g} |"
+        )
+    for i, f in enumerate(folders):
+        ms = sorted({m for r in rows for m in r["machines"].get(str(f), [])})
+        out.append(f"\nfolder {i + 1}, {f}: {'; '.join(ms) or 'no pairs'}")
+    mixed = sorted({name for r in rows for name in r["mixed_machines"]})
+    if mixed:
+        out.append(
+            f"\nWARNING: the arms of a comparison in {', '.join(mixed)} ran on more than one machine: "
+            "those pairs are not exact (split the folder by machine)"
+        )
+    return "\n".join(out)
