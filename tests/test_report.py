@@ -470,3 +470,17 @@ def test_ablation_blocks_are_checked_before_any_work(tmp_path):
     with pytest.raises(InputError, match="given twice"):
         write_report(tmp_path / "r", {}, "pytest", ablation_blocks=[tmp_path / "a", tmp_path / "a"])
     assert not (tmp_path / "r").exists()
+
+
+def test_main_table_is_over_the_episodes_both_arms_ran(tmp_path):
+    # the base also ran init states 10-19 (for the universal prompt); MAP-VLA only 0-9
+    eps = [dict(variant="base", task=0, seed=7, trial=t, success=t >= 10) for t in range(20)]
+    eps += [dict(variant="universal", task=0, seed=7, trial=t, success=False) for t in range(20)]
+    eps += [dict(variant="mapvla", task=0, seed=7, trial=t, success=t < 3) for t in range(10)]
+    _write(tmp_path / "main", eps)
+    data = write_report(tmp_path / "report", {"main": tmp_path / "main"}, "pytest")
+    md = (tmp_path / "report" / "report.md").read_text()
+    main = md.split("## 1.")[1].split("## 2.")[0]
+    assert "10 episodes of one arm without a partner" in main
+    assert "0/10" in main and "3/10" in main and "10/20" not in main
+    assert data["paired_main"]["mapvla vs base"]["pairs"] == 10

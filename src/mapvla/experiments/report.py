@@ -894,9 +894,19 @@ def write_report(
     if "main" in loaded:
         sec = loaded["main"]
         md = blocks.setdefault(1, [])
-        md += ["## 1. Main result: base policy vs MAP-VLA", "", _protocol_line(sec), ""]
+        # the table over the episodes both arms ran: a folder whose base also ran init states that MAP-VLA did
+        # not (for another variant) would otherwise compare two rates over different episodes
+        main_sec = common_units(sec, ["base", "mapvla"]) if {"base", "mapvla"} <= set(sec.cells) else sec
+        arms = sum(1 for e in sec.episodes if e["variant"] in ("base", "mapvla"))
+        md += ["## 1. Main result: base policy vs MAP-VLA", "", _protocol_line(main_sec, ["base", "mapvla"]), ""]
         md += _paragraph(models_line(sec, ["base", "mapvla"]))
-        md += [task_table(sec, ["base", "mapvla"], ABLATION_LABELS), ""]
+        if len(main_sec.episodes) < arms:
+            md += [
+                f"*Over the (task, init state, seed) that both ran: {arms - len(main_sec.episodes)} episodes of one "
+                "arm without a partner (run for another variant) are left out of this table.*",
+                "",
+            ]
+        md += [task_table(main_sec, ["base", "mapvla"], ABLATION_LABELS), ""]
         paired_md, paired = paired_rows(sec, [("base", "mapvla")], ABLATION_LABELS)
         if paired_md:
             md += [paired_md, ""]
@@ -928,7 +938,7 @@ def write_report(
             if opt_md:
                 md += [opt_md, ""]
             data["paired_ensemble_options"] = opt
-        plot_tasks(sec, ["base", "mapvla"], out / "main_per_task.png", ABLATION_LABELS, "success per task")
+        plot_tasks(main_sec, ["base", "mapvla"], out / "main_per_task.png", ABLATION_LABELS, "success per task")
         md += ["![per task](main_per_task.png)", ""]
         md = blocks.setdefault(2, [])
         md += ["## 2. Ablation", ""]
@@ -987,12 +997,12 @@ def write_report(
                 md += [tag_md, ""]
             data["paired_tagged_prompts"] = tag
         md = blocks.setdefault(6, [])
-        md += ["## 6. Partial and complete success (two-part tasks)", "", _protocol_line(sec), ""]
+        md += ["## 6. Partial and complete success (two-part tasks)", "", _protocol_line(main_sec), ""]
         md += [
             "Partial = the first goal conjunct held at some step of the episode; complete = task success.",
             "",
         ]
-        md += [partial_table(sec, ["base", "mapvla"], list(two_part_tasks), ABLATION_LABELS), ""]
+        md += [partial_table(main_sec, ["base", "mapvla"], list(two_part_tasks), ABLATION_LABELS), ""]
         lat = latency_stats(sec.episodes)
         md = blocks.setdefault(5, [])
         md += ["## 5. Latency inside rollouts", "", _protocol_line(sec), ""]
