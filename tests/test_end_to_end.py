@@ -141,6 +141,38 @@ def test_evaluate_resume_and_report_in_libero(pipeline, tmp_path):
     assert "main" in data["sections"] and (tmp_path / "report" / "report.md").exists()
 
 
+@pytest.mark.libero
+def test_a_fewshot_run_trains_its_own_base_and_memory_and_pairs_them(pipeline, tmp_path):
+    from mapvla.eval.runner import Protocol, read_episodes
+    from mapvla.experiments.pipeline import RunConfig, run
+
+    root = pipeline[0]
+    cfg = RunConfig(
+        workdir=str(tmp_path / "run"),
+        data=str(DATA),
+        tasks=(0,),
+        holdout_per_task=1,  # 3 demos: 2 for training, 1 held out
+        workers=0,
+        policy_checkpoint=str(root / "policy" / "checkpoint"),
+        library=str(root / "memory"),
+        policy=CFG,
+        train=TrainConfig(steps=10, batch_size=8, warmup_steps=2, checkpoint_every=10, log_every=5),
+        memory=MemoryConfig(tune=TuneConfig(steps=5, batch_size=4)),
+        experiments=("fewshot",),
+        fewshot=(1,),
+        fewshot_protocol=Protocol(tasks=(0,), trials=1, seeds=(7,), max_steps=6, image_size=32),
+        videos=0,
+    )
+    data = run(cfg, command="pytest")
+    info = (tmp_path / "run" / "fewshot" / "1" / "policy" / "checkpoint" / "config.json").read_text()
+    assert '"demos_per_task": 1' in info  # the few-shot base saw one demo of the task
+    lib = (tmp_path / "run" / "fewshot" / "1" / "memory" / "library.json").read_text()
+    assert '"demos_per_task": 1' in lib
+    eps = read_episodes(tmp_path / "run" / "eval" / "fewshot" / "episodes.jsonl")
+    assert sorted(e["variant"] for e in eps) == ["base@1shot", "mapvla@1shot"]
+    assert list(data["paired_fewshot"]) == ["mapvla@1shot vs base@1shot"]
+
+
 def test_library_diagnostics_reach_the_report(pipeline, tmp_path):
     from mapvla.experiments.diagnostics import diagnostics_markdown, library_diagnostics
     from mapvla.experiments.report import write_report
