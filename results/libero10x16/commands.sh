@@ -123,3 +123,30 @@ mapvla report --main results/libero10x16/lr3e-4/eval-b --library artifacts/memor
 # the two hosts' folders pooled, every pair inside its own folder (200 pairs per rung)
 python scripts/pool_blocks.py results/libero10x16/lr3e-4/eval results/libero10x16/lr3e-4/eval-b \
   --json results/libero10x16/lr3e-4/pooled.json --markdown results/libero10x16/lr3e-4/pooled.md
+
+# 2026-12-23 evening, the same family-26 host as eval-b (2 workers, nice 5; beside the chain only a few seconds
+# of targeted pytest and ruff, and one 30 s end-to-end test during the first perturbation).
+# The five perturbations on ten tasks x init states 0-4, seed 7, base vs MAP-VLA with the lr 3e-4 library, one
+# request per perturbation into one folder (17-18 min each); committed as results/libero10x16/lr3e-4/perturbations/
+for p in smudge defocus gray_table cold warm; do
+  mapvla evaluate --policy artifacts/pi0tiny-libero10x16/checkpoint --library artifacts/memory-libero10x16-lr3e-4 \
+    --modes base mapvla --perturbations $p --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.first_trial 0 \
+    --protocol.trials 5 --protocol.seeds 7 --workers 2 --out $R/eval/pert-lr3e4
+done
+# the ensemble distance over the demos' action std (mapvla+action_std), init states 10-19, into the eval-b folder:
+# exact pairs with that host's base, stage prompt and MAP-VLA
+mapvla evaluate --policy artifacts/pi0tiny-libero10x16/checkpoint --library artifacts/memory-libero10x16-lr3e-4 \
+  --modes mapvla --normalize action_std --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.first_trial 10 \
+  --protocol.trials 10 --protocol.seeds 7 --workers 2 --out $R/eval/lr3e4-b
+python scripts/pool_blocks.py results/libero10x16/lr3e-4/eval-b \
+  --pairs base:mapvla+action_std stage:mapvla+action_std mapvla:mapvla+action_std \
+  --markdown results/libero10x16/lr3e-4/action_std.md --json results/libero10x16/lr3e-4/action_std.json
+mapvla report --main results/libero10x16/lr3e-4/eval-b --library artifacts/memory-libero10x16-lr3e-4 \
+  --prompt-losses results/libero10x16/lr3e-4/prompt_losses_fresh.json --out results/libero10x16/lr3e-4/report-b
+# the recorded report, now with the perturbations (lr 3e-4 library) and the lr 3e-4 ablation pooled over both
+# hosts' folders beside the main run's own (each section names its policy and library)
+mapvla report --main results/libero10x16/eval --perturbations results/libero10x16/lr3e-4/perturbations \
+  --ablation-blocks results/libero10x16/lr3e-4/eval results/libero10x16/lr3e-4/eval-b \
+  --library artifacts/memory-libero10x16 --prompt-losses results/libero10x16/prompt_losses_fresh.json \
+  --out results/report
+cp results/report/experiment.json results/experiment.json
