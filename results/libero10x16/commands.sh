@@ -133,14 +133,19 @@ for p in smudge defocus gray_table cold warm; do
     --modes base mapvla --perturbations $p --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.first_trial 0 \
     --protocol.trials 5 --protocol.seeds 7 --workers 2 --out $R/eval/pert-lr3e4
 done
-# the ensemble distance over the demos' action std (mapvla+action_std), init states 10-19, into the eval-b folder:
-# exact pairs with that host's base, stage prompt and MAP-VLA
+# the top rung's lever: the ensemble distance over the demos' action std (mapvla+action_std, 19 min), then the
+# temperature 0.1 (mapvla+T0.1), init states 10-19, into the eval-b folder: exact pairs with that host's base,
+# stage prompt and MAP-VLA (committed as results/libero10x16/lr3e-4/eval-b/)
 mapvla evaluate --policy artifacts/pi0tiny-libero10x16/checkpoint --library artifacts/memory-libero10x16-lr3e-4 \
   --modes mapvla --normalize action_std --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.first_trial 10 \
   --protocol.trials 10 --protocol.seeds 7 --workers 2 --out $R/eval/lr3e4-b
-python scripts/pool_blocks.py results/libero10x16/lr3e-4/eval-b \
-  --pairs base:mapvla+action_std stage:mapvla+action_std mapvla:mapvla+action_std \
-  --markdown results/libero10x16/lr3e-4/action_std.md --json results/libero10x16/lr3e-4/action_std.json
+mapvla evaluate --policy artifacts/pi0tiny-libero10x16/checkpoint --library artifacts/memory-libero10x16-lr3e-4 \
+  --modes mapvla --temperature 0.1 --tag T0.1 --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.first_trial 10 \
+  --protocol.trials 10 --protocol.seeds 7 --workers 2 --out $R/eval/lr3e4-b
+python scripts/pool_blocks.py results/libero10x16/lr3e-4/eval-b --pairs base:stage base:mapvla stage:mapvla \
+  base:mapvla+action_std stage:mapvla+action_std mapvla:mapvla+action_std \
+  base:mapvla+T0.1 stage:mapvla+T0.1 mapvla:mapvla+T0.1 \
+  --markdown results/libero10x16/lr3e-4/top_rung.md --json results/libero10x16/lr3e-4/top_rung.json
 mapvla report --main results/libero10x16/lr3e-4/eval-b --library artifacts/memory-libero10x16-lr3e-4 \
   --prompt-losses results/libero10x16/lr3e-4/prompt_losses_fresh.json --out results/libero10x16/lr3e-4/report-b
 # the recorded report, now with the perturbations (lr 3e-4 library) and the lr 3e-4 ablation pooled over both

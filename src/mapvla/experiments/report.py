@@ -922,7 +922,7 @@ def write_report(
             md += [
                 "Other settings of MAP-VLA (`+action_std`: the ensemble distance over the demos' action std; "
                 "`+random`: every prompt replaced by a random one of the same norm per token, a control; any other "
-                "`+NAME`: `mapvla evaluate --tag NAME`, another library or policy, named in the folder's "
+                "`+NAME`: `mapvla evaluate --tag NAME`, another library, policy or temperature, named in the folder's "
                 "`protocol.json`), on the same (task, init state, seed):",
                 "",
             ]
