@@ -400,6 +400,13 @@ def test_perturbations_are_pooled_pair_by_pair_and_the_section_names_its_library
     assert "| MAP-VLA vs base, 2 perturbations pooled | 40 |" in section
     assert "memory `lib-a` (mapvla@smudge, mapvla@cold)" in section
     assert "policy `ck`, no memory (base@smudge, base@cold)" in section
+    assert "Init states per perturbation" not in section  # both cover init states 0-9
+    # smudge extended past cold's init states: the section says which init states each one has
+    more = [dict(e, trial=e["trial"] + 10) for e in eps if e["variant"].endswith("@smudge")]
+    _write(tmp_path / "ext", eps + more)
+    write_report(tmp_path / "r-ext", {"perturbations": tmp_path / "ext"}, "pytest")
+    text = (tmp_path / "r-ext" / "report.md").read_text()
+    assert "*Init states per perturbation (first-last, count): smudge 0-19 (20); cold 0-9 (10).*" in text
     # one perturbation alone has no pooled row
     _write(tmp_path / "one", [e for e in eps if e["variant"].endswith("@cold")])
     data = write_report(tmp_path / "r1", {"perturbations": tmp_path / "one"}, "pytest")

@@ -133,6 +133,10 @@ for p in smudge defocus gray_table cold warm; do
     --modes base mapvla --perturbations $p --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.first_trial 0 \
     --protocol.trials 5 --protocol.seeds 7 --workers 2 --out $R/eval/pert-lr3e4
 done
+# smudge extended to init states 5-9 at the end (16 min, cores otherwise idle): smudge has 100 pairs, the others 50
+mapvla evaluate --policy artifacts/pi0tiny-libero10x16/checkpoint --library artifacts/memory-libero10x16-lr3e-4 \
+  --modes base mapvla --perturbations smudge --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.first_trial 5 \
+  --protocol.trials 5 --protocol.seeds 7 --workers 2 --out $R/eval/pert-lr3e4
 # the top rung's lever: the ensemble distance over the demos' action std (mapvla+action_std, 19 min), then the
 # temperature 0.1 (mapvla+T0.1), init states 10-19, into the eval-b folder: exact pairs with that host's base,
 # stage prompt and MAP-VLA (committed as results/libero10x16/lr3e-4/eval-b/)

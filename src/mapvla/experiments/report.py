@@ -1100,6 +1100,15 @@ def write_report(
         sec = loaded["perturbations"]
         md = blocks.setdefault(3, [])
         md += ["## 3. Visual perturbations", "", _protocol_line(sec), "", *_paragraph(models_line(sec))]
+        # a folder extended for one perturbation covers more init states there than the protocol line's union
+        cover = {
+            p: _coverage([e for e in sec.episodes if e["variant"].endswith(f"@{p}")])[1]
+            for p in PERTURBATIONS
+            if f"base@{p}" in sec.cells
+        }
+        if len({tuple(c) for c in cover.values()}) > 1:
+            parts = [f"{p} {c[0]}-{c[-1]} ({len(c)})" for p, c in cover.items()]
+            md += [f"*Init states per perturbation (first-last, count): {'; '.join(parts)}.*", ""]
         rows = ["| Perturbation | Base | MAP-VLA | abs. gain | rel. gain |", "|---|---|---|---|---|"]
         for p in PERTURBATIONS:
             b, m = sec.cells.get(f"base@{p}"), sec.cells.get(f"mapvla@{p}")
