@@ -16,7 +16,6 @@ import datetime as _dt
 import sys
 from pathlib import Path
 
-from mapvla.eval.runner import EPISODES
 from mapvla.experiments.pooling import LADDER_PAIRS, read_blocks, render
 from mapvla.experiments.pooling import pool as pool_blocks
 from mapvla.shared.io import write_json
@@ -52,12 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, help="also write every row here")
     p.add_argument("--markdown", type=Path, help="also write the table here, headed by the command and the date")
     a = p.parse_args(argv)
-    for f in a.folders:
-        if not (f / EPISODES).is_file():
-            p.error(f"{f}: no {EPISODES} (not an evaluation folder)")
-    if len(set(a.folders)) != len(a.folders):
-        p.error("a folder is given twice: its pairs would count twice")
-    try:
+    try:  # read_blocks checks the folders (missing records, one given twice) before pooling
         rows = pool(a.folders, a.pairs)
     except ValueError as e:
         p.error(str(e))

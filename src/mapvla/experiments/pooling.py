@@ -19,6 +19,7 @@ from pathlib import Path
 
 from mapvla.eval.runner import EPISODES, read_episodes
 from mapvla.eval.stats import compare_pooled, pair_key, paired_outcomes
+from mapvla.shared.errors import InputError
 
 #: the ablation's rungs against the base, then each rung against the one below it
 LADDER_PAIRS: tuple[tuple[str, str], ...] = (
@@ -45,8 +46,18 @@ def block_machines(eps: Sequence[Mapping], baseline: str, variant: str) -> list[
     return sorted({episode_machine(e) for e in eps if e.get("variant") in (baseline, variant) and pair_key(e) in pairs})
 
 
+def check_folders(folders: Sequence[str | os.PathLike]) -> None:
+    """Refuse a folder without episode records, or one given twice (its pairs would count twice)."""
+    for f in folders:
+        if not (Path(f) / EPISODES).is_file():
+            raise InputError(f"{f}: no {EPISODES} (not an evaluation folder)")
+    if len({str(f) for f in folders}) != len(folders):
+        raise InputError("a folder is given twice: its pairs would count twice")
+
+
 def read_blocks(folders: Sequence[str | os.PathLike]) -> dict[str, list[dict]]:
-    """Each folder's episode records, by the folder's name as given."""
+    """Each folder's episode records, by the folder's name as given (checked by :func:`check_folders`)."""
+    check_folders(folders)
     return {str(f): read_episodes(Path(f) / EPISODES) for f in folders}
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import os
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -87,12 +88,12 @@ def _paragraph(text: str) -> list[str]:
     return [text, ""] if text else []
 
 
-def models_line(sec: Section, variants: list[str] | None = None) -> str:
-    """Which policy checkpoint and which memory library the section's variants (default: all) ran with, from
-    the folder's ``protocol.json`` (a report can join sections evaluated with different libraries)."""
+def models_line(protocol: dict, names: Collection[str]) -> str:
+    """Which policy checkpoint and which memory library the variants ``names`` ran with, from a folder's
+    ``protocol.json`` (a report can join sections evaluated with different libraries)."""
     groups: dict[tuple[str, str | None], list[str]] = {}
-    for v in sec.protocol.get("variants", []):
-        if v.get("name") in sec.cells and (variants is None or v["name"] in variants):
+    for v in protocol.get("variants", []):
+        if v.get("name") in names:
             groups.setdefault((v.get("policy") or "?", v.get("library")), []).append(v["name"])
     if not groups:
         return ""
@@ -805,27 +806,21 @@ MISSING_SECTIONS = (
 )
 
 
-def check_blocks(folders: list[str | os.PathLike]) -> dict[str, list[dict]]:
-    """The records of each block folder, refusing a folder without records or one given twice (before any
-    work starts)."""
-    from mapvla.experiments.pooling import read_blocks
+def check_blocks(folders: list[str | os.PathLike]) -> None:
+    """``--ablation-blocks``: refuse a folder without records or one given twice, before any work starts."""
+    from mapvla.experiments.pooling import check_folders
 
-    names = [str(f) for f in folders]
-    if len(set(names)) != len(names):
-        raise InputError("--ablation-blocks: a folder is given twice (its pairs would count twice)")
-    for f in folders:
-        if not (Path(f) / "episodes.jsonl").is_file():
-            raise InputError(f"--ablation-blocks: {f}: no episodes.jsonl (not an evaluation folder)")
-    return read_blocks(folders)
+    try:
+        check_folders(folders)
+    except InputError as e:
+        raise InputError(f"--ablation-blocks: {e}") from None
 
 
-def _folder_models(folder: str) -> str:
+def _folder_models(folder: str, names: set[str]) -> str:
     p = Path(folder) / "protocol.json"
     if not p.is_file():
         return ""
-    proto = json.loads(p.read_text(encoding="utf-8"))
-    cells = {v.get("name"): {} for v in proto.get("variants", [])}
-    return models_line(Section(folder, proto, cells), None)
+    return models_line(json.loads(p.read_text(encoding="utf-8")), names)
 
 
 def pooled_ablation_markdown(blocks: dict[str, list[dict]]) -> tuple[str, dict]:
@@ -850,7 +845,7 @@ def pooled_ablation_markdown(blocks: dict[str, list[dict]]) -> tuple[str, dict]:
     ]
     for i, f in enumerate(folders):
         cov = _coverage([e for e in blocks[f] if e.get("variant") in ABLATION])
-        models = _folder_models(f)
+        models = _folder_models(f, {e.get("variant") for e in blocks[f]})
         lines.append(
             f"- folder {i + 1}, `{f}`: tasks {cov[0]}, init states {cov[1][0]}-{cov[1][-1]}, seeds {cov[2]}"
             + (f"; {models.strip('*')}" if models else "")
@@ -876,7 +871,12 @@ def write_report(
     ``sections`` maps a section name (``main``, ``perturbations``, ``fewshot``) to its evaluation folder.
     ``ablation_blocks``: folders of one more ablation, one per machine (:func:`pooled_ablation_markdown`).
     """
-    pooled_blocks = check_blocks(ablation_blocks) if ablation_blocks else None
+    pooled_blocks = None
+    if ablation_blocks:
+        from mapvla.experiments.pooling import read_blocks
+
+        check_blocks(ablation_blocks)
+        pooled_blocks = read_blocks(ablation_blocks)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     loaded = {k: s for k, s in ((k, load_section(k, f)) for k, f in sections.items()) if s is not None}
@@ -899,7 +899,7 @@ def write_report(
         main_sec = common_units(sec, ["base", "mapvla"]) if {"base", "mapvla"} <= set(sec.cells) else sec
         arms = sum(1 for e in sec.episodes if e["variant"] in ("base", "mapvla"))
         md += ["## 1. Main result: base policy vs MAP-VLA", "", _protocol_line(main_sec, ["base", "mapvla"]), ""]
-        md += _paragraph(models_line(sec, ["base", "mapvla"]))
+        md += _paragraph(models_line(sec.protocol, {"base", "mapvla"} & set(sec.cells)))
         if len(main_sec.episodes) < arms:
             md += [
                 f"*Over the (task, init state, seed) that both ran: {arms - len(main_sec.episodes)} episodes of one "
@@ -1099,7 +1099,13 @@ def write_report(
     if "perturbations" in loaded:
         sec = loaded["perturbations"]
         md = blocks.setdefault(3, [])
-        md += ["## 3. Visual perturbations", "", _protocol_line(sec), "", *_paragraph(models_line(sec))]
+        md += [
+            "## 3. Visual perturbations",
+            "",
+            _protocol_line(sec),
+            "",
+            *_paragraph(models_line(sec.protocol, sec.cells)),
+        ]
         # a folder extended for one perturbation covers more init states there than the protocol line's union
         cover = {
             p: _coverage([e for e in sec.episodes if e["variant"].endswith(f"@{p}")])[1]
@@ -1147,7 +1153,7 @@ def write_report(
     if "fewshot" in loaded:
         sec = loaded["fewshot"]
         md = blocks.setdefault(4, [])
-        md += ["## 4. Few-shot", "", _protocol_line(sec), "", *_paragraph(models_line(sec))]
+        md += ["## 4. Few-shot", "", _protocol_line(sec), "", *_paragraph(models_line(sec.protocol, sec.cells))]
         md += ["Base policy trained, and memory built, from only N demonstrations per task.", ""]
         names = [v for v in sorted(sec.cells)]
         md += [summary_table(sec, names), "", task_table(sec, names), ""]
