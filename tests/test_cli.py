@@ -129,36 +129,31 @@ def test_prompt_control_is_checked_and_part_of_a_variant_identity(tmp_path):
         )
 
 
-def test_report_checks_prompt_loss_files_before_the_library_diagnostics(tmp_path, capsys, monkeypatch):
-    import mapvla.experiments.diagnostics as diagnostics
-
-    def no_work(*a, **k):
-        raise AssertionError("the library's diagnostics ran before the bad file was refused")
-
-    monkeypatch.setattr(diagnostics, "library_report_extras", no_work)
+def _bad_prompt_losses(tmp_path):
     bad = tmp_path / "losses.json"
     bad.write_text('{"segmentation": {}}')
-    with pytest.raises(SystemExit) as e:
-        main(["report", "--library", LIBRARY, "--prompt-losses", str(bad), "--out", str(tmp_path / "r")])
-    assert e.value.code == 2
-    err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and str(bad) in err and "prompt_losses" in err
-    assert not (tmp_path / "r").exists()
+    return ["--prompt-losses", str(bad)], [str(bad), "prompt_losses"]
 
 
-def test_report_checks_ablation_blocks_before_the_library_diagnostics(tmp_path, capsys, monkeypatch):
+def _missing_ablation_block(tmp_path):
+    missing = tmp_path / "no-such-eval"
+    return ["--ablation-blocks", str(missing)], [str(missing), "no episodes.jsonl"]
+
+
+@pytest.mark.parametrize("bad_input", [_bad_prompt_losses, _missing_ablation_block])
+def test_report_checks_its_inputs_before_the_library_diagnostics(tmp_path, capsys, monkeypatch, bad_input):
     import mapvla.experiments.diagnostics as diagnostics
 
     def no_work(*a, **k):
-        raise AssertionError("the library's diagnostics ran before the bad folder was refused")
+        raise AssertionError("the library's diagnostics ran before the bad input was refused")
 
     monkeypatch.setattr(diagnostics, "library_report_extras", no_work)
-    missing = tmp_path / "no-such-eval"
+    args, named = bad_input(tmp_path)
     with pytest.raises(SystemExit) as e:
-        main(["report", "--library", LIBRARY, "--ablation-blocks", str(missing), "--out", str(tmp_path / "r")])
+        main(["report", "--library", LIBRARY, *args, "--out", str(tmp_path / "r")])
     assert e.value.code == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and str(missing) in err and "no episodes.jsonl" in err
+    assert err.count("\n") == 0 and all(x in err for x in named)
     assert not (tmp_path / "r").exists()
 
 
