@@ -80,6 +80,30 @@ def test_prompt_losses_on_demonstrations(pipeline, tmp_path):
         main(["diagnose", "--library", str(root / "memory"), "--data", str(DATA)])
 
 
+def test_chunk_choice_on_a_heldout_demonstration(pipeline, tmp_path, capsys):
+    """``mapvla diagnose --chunk-choice``: a memory of demos 0 and 1, demo 2 replayed open loop through it; the
+    library's own demos are refused in one line."""
+    import json
+
+    from mapvla.cli import main
+
+    root, _, policy, episodes = pipeline
+    build_memory(
+        policy, episodes[:2], tmp_path / "mem", MemoryConfig(tune=TuneConfig(steps=10, batch_size=8)), progress=False
+    )
+    out = tmp_path / "d.json"
+    ck = str(root / "policy" / "checkpoint")
+    argv = ["diagnose", "--library", str(tmp_path / "mem"), "--policy", ck, "--data", str(DATA), "--chunk-choice"]
+    main([*argv, "--episodes", "2", "--out", str(out)])
+    cc = json.loads(out.read_text())["chunk_choice"]
+    assert cc["episodes"] == [2] and cc["replan"] == 5 and cc["queries"] == len(range(0, len(episodes[2]) - 3, 5))
+    assert set(cc["error"]) == {"base", "prompted", "blend", "oracle", "reference"}
+    assert "oracle choice" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([*argv, "--episodes", "1"])
+    assert "episode 1 is demonstration 1 of the library's task" in capsys.readouterr().err
+
+
 def test_dataset_is_real_libero(pipeline):
     _, ds, _, episodes = pipeline
     assert len(ds) == 3 and all(ep.task_id == 0 and ep.suite == "libero_10" for ep in episodes)

@@ -226,6 +226,10 @@ def cmd_diagnose(a: argparse.Namespace) -> None:
 
     if (a.data is None) != (a.policy is None):
         raise UserError("--data and --policy go together (the prompts' losses on those demonstrations)")
+    if a.chunk_choice and a.data is None:
+        raise UserError("--chunk-choice replays demonstrations: give them with --data and --policy")
+    if a.replan < 1:
+        raise UserError(f"--replan must be >= 1, got {a.replan}")
     from mapvla.offline.library import MemoryLibrary
 
     lib = MemoryLibrary.load(a.library)  # once, for both the diagnostics and the prompt losses
@@ -240,6 +244,12 @@ def cmd_diagnose(a: argparse.Namespace) -> None:
         ids = list(a.episodes) if a.episodes else list(ds.episode_indices)
         eps = [ds.episode(i, images=True, resize=policy.frame_transform()) for i in ids]
         out["prompt_losses"] = dict(prompt_losses_on_demos(policy, lib, eps), dataset=str(a.data))
+        if a.chunk_choice:
+            from mapvla.experiments.chunk_choice import chunk_choice_markdown, chunk_choice_on_demos
+
+            cc = dict(chunk_choice_on_demos(policy, lib, eps, replan=a.replan), dataset=str(a.data))
+            out["chunk_choice"] = cc
+            print(chunk_choice_markdown(cc), file=sys.stderr)
     print(json.dumps(out, indent=2))
     if a.out:
         Path(a.out).write_text(json.dumps(out, indent=2), encoding="utf-8")
@@ -525,6 +535,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--data", help="demonstrations (a dataset folder) to measure the prompts on")
     s.add_argument("--episodes", type=int, nargs="*", help="episode indices of --data (default: all)")
     s.add_argument("--device", default="cpu", help="torch device for the policy (cpu, cuda[:N], mps, auto)")
+    s.add_argument(
+        "--chunk-choice",
+        action="store_true",
+        help="with --data (held-out demos): replay them open loop through the full method and score the "
+        "ensemble's choice between base and prompted chunk against the demonstrator's actions",
+    )
+    s.add_argument("--replan", type=int, default=5, help="--chunk-choice: frames between queries (as evaluated)")
     s.set_defaults(func=cmd_diagnose)
     return p
 

@@ -93,6 +93,9 @@ class MemoryAugmentedPolicy:
         self.history: list[np.ndarray] = []
         self.generator = torch.Generator().manual_seed(0)
         self.last_info: dict = {}
+        # the mapvla mode's two chunks and the reference of the last query, for open-loop diagnostics
+        # (mapvla.experiments.chunk_choice); kept out of last_info, which is logged and sent to clients
+        self.last_chunks: dict[str, np.ndarray] = {}
 
     def _prompt(self, granularity: str, stage: int) -> torch.Tensor:
         """The prompt of the current task at ``stage`` (the library's, or its random control)."""
@@ -121,6 +124,7 @@ class MemoryAugmentedPolicy:
         self.history = []
         self.generator = torch.Generator().manual_seed(int(seed))
         self.last_info = {}
+        self.last_chunks = {}
 
     def observe(self, state: np.ndarray) -> None:
         """Record the robot state of a step executed without a policy query (keeps the retrieval window dense)."""
@@ -181,6 +185,7 @@ class MemoryAugmentedPolicy:
             )
             out = pol.sample_actions(both, inp.repeat(2), noise.repeat(2, 1, 1), steps).cpu().numpy()
             a_base, a_mem = out[0], out[1]
+            self.last_chunks = {"base": a_base, "prompted": a_mem, "reference": ref}
             chunk, alpha = ensemble(a_mem, a_base, ref, temperature=self.config.temperature, scale=self.action_scale())
             # the distances behind alpha (plain squared L2): whole chunk, gripper column alone (the last action
             # dimension) and per action dimension, logged so that the report can show whether alpha moves only

@@ -1,0 +1,279 @@
+"""How good is the ensemble's choice? Held-out demonstrations replayed open loop through the full method.
+
+MAP-VLA's last step blends the base chunk and the prompted chunk by which of them is nearer to the retrieved
+demonstration's actions. Whether that choice can add anything over the prompted chunk alone is a question
+about the reference: it helps only if "nearer to the reference" tends to mean "nearer to what should be done".
+On a demonstration the memory does not hold, what should be done is known: the demonstrator's next ``H``
+actions. :func:`replay_choices` feeds each held-out episode's own states and images, at the evaluation's
+replanning cadence, to a :class:`~mapvla.online.augmented.MemoryAugmentedPolicy` in ``mapvla`` mode (real
+retrieval, stage tracking, prompts and noise) and records, per query, the squared error to the demonstrator of
+the base chunk, the prompted chunk, the blended output, the reference itself and the better of the two chunks
+(the oracle choice, the most any choice between them can give). :func:`summarize_choices` turns that into
+errors relative to the base (95% bootstrap over episodes: the queries of one episode are not independent),
+how often the ensemble leans the oracle's way, and both by retrieval distance.
+
+Open loop is not closed loop: the states are the demonstrator's, not the policy's own drift. The replay says
+what the choice can do where the memory's reference is as relevant as it will ever be.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from mapvla.shared.errors import InputError
+
+#: the chunk sources scored against the demonstrator's actions, in table order
+SOURCES = ("base", "prompted", "blend", "oracle", "reference")
+SOURCE_NAMES = {
+    "base": "base chunk",
+    "prompted": "prompted chunk (stage prompt)",
+    "blend": "MAP-VLA output (blend)",
+    "oracle": "better of the two chunks (oracle choice)",
+    "reference": "retrieved reference actions",
+}
+
+
+def _check_heldout(library, episodes) -> None:
+    """Refuse an episode whose states are one of the library's demonstrations: its reference would be itself."""
+    for ep in episodes:
+        for task in library.tasks:
+            for i, s in enumerate(task.states):
+                if s.shape == ep.states.shape and np.array_equal(s, ep.states):
+                    raise InputError(
+                        f"episode {ep.episode_index} is demonstration {i} of the library's task {task.key!r}; "
+                        "replay held-out episodes (ones the memory does not hold)"
+                    )
+
+
+def replay_choices(policy, library, episodes: Sequence, *, replan: int = 5, temperature: float = 1.0) -> dict:
+    """Replay ``episodes`` (with images, not in ``library``) open loop; per-query arrays (see module doc).
+
+    A query every ``replan`` frames, as in evaluation; queries whose ``H`` demonstrator actions run past the
+    episode's end are skipped (there is no truth to score them against). The noise of an episode's queries is
+    seeded by its episode index, so a replay is reproducible."""
+    from mapvla.online.augmented import AugmentConfig, MemoryAugmentedPolicy
+    from mapvla.shared.schema import Observation
+
+    if replan < 1:
+        raise InputError(f"replan must be >= 1, got {replan}")
+    if not episodes:
+        raise InputError("no episodes to replay")
+    for ep in episodes:
+        if ep.images is None:
+            raise InputError(f"episode {ep.episode_index}: replay needs its images (load it with images=True)")
+        missing = [c for c in policy.config.cameras if c not in ep.images]
+        if missing:
+            raise InputError(
+                f"episode {ep.episode_index}: no {missing} images (the policy reads {policy.config.cameras})"
+            )
+    _check_heldout(library, episodes)
+    agent = MemoryAugmentedPolicy(policy, library, AugmentConfig(mode="mapvla", temperature=temperature))
+    h = policy.action_horizon
+    cols: dict[str, list] = {k: [] for k in ("episode", "task", "frame", "stage", "distance", "alpha")}
+    cols.update({f"e_{s}": [] for s in SOURCES})
+    cols.update({k: [] for k in ("d_mem", "d_base", "d_mem_arm", "d_base_arm")})
+    for ep in episodes:
+        agent.reset(_identity(library, ep), seed=int(ep.episode_index))
+        task_pos = agent.task_pos
+        for t in range(len(ep)):
+            if t % replan:
+                agent.observe(ep.states[t])
+                continue
+            obs = Observation(
+                state=ep.states[t],
+                instruction=ep.instruction,
+                images={c: ep.images[c][t] for c in policy.config.cameras},
+            )
+            out = agent.act(obs)
+            if t + h > len(ep):
+                continue
+            truth = ep.actions[t : t + h].astype(np.float64)
+            ch = agent.last_chunks
+            base, prompted, ref = (np.asarray(ch[k], dtype=np.float64) for k in ("base", "prompted", "reference"))
+            err = {
+                "base": _sq(base, truth),
+                "prompted": _sq(prompted, truth),
+                "blend": _sq(out, truth),
+                "reference": _sq(ref, truth),
+            }
+            err["oracle"] = min(err["base"], err["prompted"])
+            for s in SOURCES:
+                cols[f"e_{s}"].append(err[s])
+            info = agent.last_info
+            cols["episode"].append(int(ep.episode_index))
+            cols["task"].append(int(task_pos))
+            cols["frame"].append(t)
+            cols["stage"].append(int(info["stage"]))
+            cols["distance"].append(float(info["distance"]))
+            cols["alpha"].append(float(info["alpha"]))
+            cols["d_mem"].append(_sq(prompted, ref))
+            cols["d_base"].append(_sq(base, ref))
+            # the same distances without the gripper column, whose +-1 commands dominate a squared distance
+            cols["d_mem_arm"].append(_sq(prompted[:, :-1], ref[:, :-1]))
+            cols["d_base_arm"].append(_sq(base[:, :-1], ref[:, :-1]))
+    arrays = {k: np.asarray(v) for k, v in cols.items()}
+    if len(arrays["frame"]) == 0:
+        raise InputError(f"no query of these episodes has {h} actions after it (episodes shorter than the horizon)")
+    arrays["task_keys"] = np.asarray([t.key for t in library.tasks])
+    return arrays
+
+
+def _identity(library, ep):
+    """The library position of an episode's task: by suite/task id when the library has it, else instruction."""
+    key = f"{ep.suite}/{ep.task_id}" if ep.suite is not None else None
+    keys = [t.key for t in library.tasks]
+    return key if key in keys else ep.instruction
+
+
+def _sq(a, b) -> float:
+    d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+    return float(np.sum(d * d))
+
+
+def _bootstrap(groups: list[np.ndarray], stat, resamples: int, rng) -> list[float]:
+    """95% percentile interval of ``stat(indices)`` over resampled groups (episodes); resamples where the
+    statistic is undefined (nan: e.g. no query with an oracle choice) are left out, all of them: [nan, nan]."""
+    vals = []
+    for _ in range(resamples):
+        pick = rng.integers(0, len(groups), len(groups))
+        vals.append(stat(np.concatenate([groups[i] for i in pick])))
+    vals = np.asarray(vals, dtype=np.float64)
+    vals = vals[np.isfinite(vals)]
+    if len(vals) == 0:
+        return [float("nan"), float("nan")]
+    lo, hi = np.percentile(vals, [2.5, 97.5])
+    return [float(lo), float(hi)]
+
+
+def summarize_choices(arrays: dict, *, resamples: int = 2000, seed: int = 0, bins: int = 5) -> dict:
+    """Errors relative to the base, the choice's agreement with the oracle, both by retrieval distance
+    (``bins`` quantile bins) and per task (JSON-able). Agreement counts the queries whose two chunks differ in
+    error; the ensemble leans to the prompted chunk where alpha > 1/2."""
+    rng = np.random.default_rng(seed)
+    ep = arrays["episode"]
+    groups = [np.flatnonzero(ep == e) for e in np.unique(ep)]
+    e = {s: arrays[f"e_{s}"] for s in SOURCES}
+    oracle_prompted = e["prompted"] < e["base"]
+    decided = e["prompted"] != e["base"]
+    lean = arrays["alpha"] > 0.5
+    lean_arm = arrays["d_mem_arm"] < arrays["d_base_arm"]
+
+    def rel(s):
+        return lambda idx: float(e[s][idx].mean() / e["base"][idx].mean() - 1)
+
+    def agree(mask_lean):
+        def f(idx):
+            d = idx[decided[idx]]
+            return float(np.mean(mask_lean[d] == oracle_prompted[d])) if len(d) else float("nan")
+
+        return f
+
+    all_idx = np.arange(len(ep))
+    out: dict = {
+        "episodes": [int(x) for x in np.unique(ep)],
+        "queries": int(len(ep)),
+        "error": {
+            s: {
+                "mean": float(e[s].mean()),
+                "rel_to_base": rel(s)(all_idx),
+                "ci95": _bootstrap(groups, rel(s), resamples, rng) if s != "base" else [0.0, 0.0],
+            }
+            for s in SOURCES
+        },
+        "choice": {
+            "prompted_better": float(oracle_prompted[decided].mean()),
+            "leans_prompted": float(lean.mean()),
+            "mean_alpha": float(arrays["alpha"].mean()),
+            "agreement": agree(lean)(all_idx),
+            "agreement_ci95": _bootstrap(groups, agree(lean), resamples, rng),
+            "agreement_arm_only": agree(lean_arm)(all_idx),
+            "agreement_arm_only_ci95": _bootstrap(groups, agree(lean_arm), resamples, rng),
+        },
+    }
+    edges = np.quantile(arrays["distance"], np.linspace(0, 1, bins + 1))
+    rows = []
+    for k in range(bins):
+        lo, hi = edges[k], edges[k + 1]
+        idx = np.flatnonzero((arrays["distance"] >= lo) & ((arrays["distance"] < hi) | (k == bins - 1)))
+        if len(idx) == 0:
+            continue
+        rows.append(
+            {
+                "distance": [float(lo), float(hi)],
+                "queries": int(len(idx)),
+                "prompted_better": float(oracle_prompted[idx][decided[idx]].mean()) if decided[idx].any() else None,
+                "agreement": agree(lean)(idx),
+                "rel_prompted": rel("prompted")(idx),
+                "rel_blend": rel("blend")(idx),
+                "rel_oracle": rel("oracle")(idx),
+                "rel_reference": rel("reference")(idx),
+            }
+        )
+    out["by_retrieval_distance"] = rows
+    keys = arrays["task_keys"]
+    out["per_task"] = {
+        str(keys[t]): {
+            "queries": int(len(idx)),
+            "rel_prompted": rel("prompted")(idx),
+            "rel_blend": rel("blend")(idx),
+            "rel_oracle": rel("oracle")(idx),
+            "agreement": agree(lean)(idx),
+        }
+        for t in np.unique(arrays["task"])
+        if len(idx := np.flatnonzero(arrays["task"] == t))
+    }
+    return out
+
+
+def chunk_choice_on_demos(policy, library, episodes: Sequence, *, replan: int = 5, resamples: int = 2000) -> dict:
+    """:func:`replay_choices` then :func:`summarize_choices`, with the replay's settings (JSON-able)."""
+    arrays = replay_choices(policy, library, episodes, replan=replan)
+    return {
+        "replan": int(replan),
+        "horizon": int(policy.action_horizon),
+        **summarize_choices(arrays, resamples=resamples),
+    }
+
+
+def _pct(x) -> str:
+    return "n/a" if x is None or x != x else f"{100 * x:+.1f}%"
+
+
+def chunk_choice_markdown(d: dict) -> str:
+    """The summary as markdown: the error table and the choice table."""
+    c = d["choice"]
+    lines = [
+        f"Open-loop replay of {len(d['episodes'])} held-out demonstrations, {d['queries']} queries (every "
+        f"{d['replan']} frames, chunks of {d['horizon']}); squared error to the demonstrator's next actions, "
+        "relative to the base chunk, 95% bootstrap over episodes.",
+        "",
+        "| chunk | mean squared error | vs base [95% CI] |",
+        "|---|---|---|",
+    ]
+    for s in SOURCES:
+        r = d["error"][s]
+        ci = "" if s == "base" else f"{_pct(r['rel_to_base'])} [{_pct(r['ci95'][0])}, {_pct(r['ci95'][1])}]"
+        lines.append(f"| {SOURCE_NAMES[s]} | {r['mean']:.4f} | {ci} |")
+    lines += [
+        "",
+        f"The prompted chunk is the nearer one to the demonstrator in {100 * c['prompted_better']:.0f}% of queries; "
+        f"the ensemble leans to it (alpha > 1/2) in {100 * c['leans_prompted']:.0f}% (mean alpha "
+        f"{c['mean_alpha']:.2f}) and agrees with the oracle's choice in {100 * c['agreement']:.1f}% "
+        f"[{100 * c['agreement_ci95'][0]:.1f}, {100 * c['agreement_ci95'][1]:.1f}] (50% is a coin); with the "
+        f"gripper column left out of its distances, {100 * c['agreement_arm_only']:.1f}% "
+        f"[{100 * c['agreement_arm_only_ci95'][0]:.1f}, {100 * c['agreement_arm_only_ci95'][1]:.1f}].",
+        "",
+        "| retrieval distance | queries | prompted nearer | agreement | prompted vs base | blend vs base "
+        "| oracle vs base | reference vs base |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in d["by_retrieval_distance"]:
+        pb = "n/a" if r["prompted_better"] is None else f"{100 * r['prompted_better']:.0f}%"
+        lines.append(
+            f"| {r['distance'][0]:.3f}-{r['distance'][1]:.3f} | {r['queries']} | {pb} | {100 * r['agreement']:.0f}% "
+            f"| {_pct(r['rel_prompted'])} | {_pct(r['rel_blend'])} | {_pct(r['rel_oracle'])} "
+            f"| {_pct(r['rel_reference'])} |"
+        )
+    return "\n".join(lines) + "\n"
