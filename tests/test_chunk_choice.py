@@ -41,6 +41,9 @@ def _arrays(rng, n_eps, per_ep, n_tasks=2):
         "d_base": rng.uniform(0, 1, n),
         "d_mem_arm": rng.uniform(0, 1, n),
         "d_base_arm": rng.uniform(0, 1, n),
+        "d_mem_cons": rng.uniform(0, 1, n),
+        "d_base_cons": rng.uniform(0, 1, n),
+        "e_consensus": rng.uniform(0.1, 2.0, n),
         "task_keys": np.asarray([f"t{k}" for k in range(n_tasks)]),
     }
 
@@ -60,7 +63,7 @@ def test_summary_matches_brute_force(seed, n_eps, per_ep, ties):
         assert s["error"][src]["mean"] == pytest.approx(sum(a[f"e_{src}"]) / n)
         assert s["error"][src]["rel_to_base"] == pytest.approx(sum(a[f"e_{src}"]) / sum(a["e_base"]) - 1)
     agree = total = better = 0
-    agree_arm = 0
+    agree_arm = agree_cons = 0
     for q in range(n):
         if a["e_prompted"][q] == a["e_base"][q]:
             continue
@@ -69,10 +72,12 @@ def test_summary_matches_brute_force(seed, n_eps, per_ep, ties):
         better += oracle
         agree += (a["alpha"][q] > 0.5) == oracle
         agree_arm += (a["d_mem_arm"][q] < a["d_base_arm"][q]) == oracle
+        agree_cons += (a["d_mem_cons"][q] < a["d_base_cons"][q]) == oracle
     c = s["choice"]
     if total:
         assert c["agreement"] == pytest.approx(agree / total)
         assert c["agreement_arm_only"] == pytest.approx(agree_arm / total)
+        assert c["agreement_consensus"] == pytest.approx(agree_cons / total)
         assert c["prompted_better"] == pytest.approx(better / total)
         lo, hi = c["agreement_ci95"]
         assert (math.isnan(lo) and math.isnan(hi)) or lo <= hi
@@ -135,3 +140,18 @@ def test_refuses_the_librarys_own_demonstrations(setup):
         replay_choices(policy, lib, [no_images])
     with pytest.raises(InputError, match="replan"):
         replay_choices(policy, lib, heldout, replan=0)
+
+
+def test_consensus_of_one_demo_is_the_retrieved_reference(setup, monkeypatch):
+    """With one demonstration in the consensus, it is the nearest of the per-demonstration winners: the
+    reference the full method retrieves over all demonstrations at once."""
+    import mapvla.experiments.chunk_choice as cc
+
+    policy, lib, _, heldout = setup
+    monkeypatch.setattr(cc, "CONSENSUS_DEMOS", 1)
+    a = replay_choices(policy, lib, heldout, replan=4)
+    np.testing.assert_allclose(a["e_consensus"], a["e_reference"], rtol=1e-12)
+    np.testing.assert_allclose(a["d_mem_cons"], a["d_mem"], rtol=1e-9)
+    monkeypatch.setattr(cc, "CONSENSUS_DEMOS", 3)
+    b = replay_choices(policy, lib, heldout, replan=4)
+    assert not np.allclose(b["e_consensus"], b["e_reference"])  # an average of three demos is another chunk

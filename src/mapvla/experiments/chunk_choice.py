@@ -25,13 +25,16 @@ import numpy as np
 from mapvla.shared.errors import InputError
 
 #: the chunk sources scored against the demonstrator's actions, in table order
-SOURCES = ("base", "prompted", "blend", "oracle", "reference")
+SOURCES = ("base", "prompted", "blend", "oracle", "reference", "consensus")
+#: how many demonstrations the consensus reference averages (their nearest windows, one per demonstration)
+CONSENSUS_DEMOS = 5
 SOURCE_NAMES = {
     "base": "base chunk",
     "prompted": "prompted chunk (stage prompt)",
     "blend": "MAP-VLA output (blend)",
     "oracle": "better of the two chunks (oracle choice)",
     "reference": "retrieved reference actions",
+    "consensus": f"consensus reference (mean of the {CONSENSUS_DEMOS} nearest demos' actions)",
 }
 
 
@@ -73,7 +76,8 @@ def replay_choices(policy, library, episodes: Sequence, *, replan: int = 5, temp
     h = policy.action_horizon
     cols: dict[str, list] = {k: [] for k in ("episode", "task", "frame", "stage", "distance", "alpha")}
     cols.update({f"e_{s}": [] for s in SOURCES})
-    cols.update({k: [] for k in ("d_mem", "d_base", "d_mem_arm", "d_base_arm")})
+    cols.update({k: [] for k in ("d_mem", "d_base", "d_mem_arm", "d_base_arm", "d_mem_cons", "d_base_cons")})
+    per_demo: dict[int, list] = {}
     for ep in episodes:
         agent.reset(_identity(library, ep), seed=int(ep.episode_index))
         task_pos = agent.task_pos
@@ -99,6 +103,8 @@ def replay_choices(policy, library, episodes: Sequence, *, replan: int = 5, temp
                 "reference": _sq(ref, truth),
             }
             err["oracle"] = min(err["base"], err["prompted"])
+            cons = _consensus(per_demo, library, task_pos, agent, h)
+            err["consensus"] = _sq(cons, truth)
             for s in SOURCES:
                 cols[f"e_{s}"].append(err[s])
             info = agent.last_info
@@ -113,11 +119,35 @@ def replay_choices(policy, library, episodes: Sequence, *, replan: int = 5, temp
             # the same distances without the gripper column, whose +-1 commands dominate a squared distance
             cols["d_mem_arm"].append(_sq(prompted[:, :-1], ref[:, :-1]))
             cols["d_base_arm"].append(_sq(base[:, :-1], ref[:, :-1]))
+            cols["d_mem_cons"].append(_sq(prompted, cons))
+            cols["d_base_cons"].append(_sq(base, cons))
     arrays = {k: np.asarray(v) for k, v in cols.items()}
     if len(arrays["frame"]) == 0:
         raise InputError(f"no query of these episodes has {h} actions after it (episodes shorter than the horizon)")
     arrays["task_keys"] = np.asarray([t.key for t in library.tasks])
     return arrays
+
+
+def _consensus(cache: dict, library, task_pos: int, agent, horizon: int) -> np.ndarray:
+    """The mean of the reference chunks of the ``CONSENSUS_DEMOS`` demonstrations whose best window (each
+    searched on its own, within one stage of the agent's stage before this query) is nearest the window."""
+    from mapvla.online.retrieval import Retriever, pad_window
+
+    if task_pos not in cache:
+        t = library.tasks[task_pos]
+        cache[task_pos] = [
+            Retriever([s], [lab], window=agent.window, features=agent.features, demo_actions=[a])
+            for s, a, lab in zip(t.states, t.actions, t.labels, strict=True)
+        ]
+    win = pad_window(np.stack(agent.history[-agent.window :]), agent.window)
+    stage = int(agent.last_info["prev_stage"])
+    hits = []
+    for k, r in enumerate(cache[task_pos]):
+        res = r.query(win, stage)
+        hits.append((res.distance, k, res.index))
+    hits.sort()  # nearest first; ties by demonstration order
+    refs = [cache[task_pos][k].reference_actions(0, j, horizon) for _, k, j in hits[:CONSENSUS_DEMOS]]
+    return np.mean(np.asarray(refs, dtype=np.float64), axis=0)
 
 
 def _identity(library, ep):
@@ -159,6 +189,7 @@ def summarize_choices(arrays: dict, *, resamples: int = 2000, seed: int = 0, bin
     decided = e["prompted"] != e["base"]
     lean = arrays["alpha"] > 0.5
     lean_arm = arrays["d_mem_arm"] < arrays["d_base_arm"]
+    lean_cons = arrays["d_mem_cons"] < arrays["d_base_cons"]
 
     def rel(s):
         return lambda idx: float(e[s][idx].mean() / e["base"][idx].mean() - 1)
@@ -190,6 +221,8 @@ def summarize_choices(arrays: dict, *, resamples: int = 2000, seed: int = 0, bin
             "agreement_ci95": _bootstrap(groups, agree(lean), resamples, rng),
             "agreement_arm_only": agree(lean_arm)(all_idx),
             "agreement_arm_only_ci95": _bootstrap(groups, agree(lean_arm), resamples, rng),
+            "agreement_consensus": agree(lean_cons)(all_idx),
+            "agreement_consensus_ci95": _bootstrap(groups, agree(lean_cons), resamples, rng),
         },
     }
     edges = np.quantile(arrays["distance"], np.linspace(0, 1, bins + 1))
@@ -263,7 +296,9 @@ def chunk_choice_markdown(d: dict) -> str:
         f"{c['mean_alpha']:.2f}) and agrees with the oracle's choice in {100 * c['agreement']:.1f}% "
         f"[{100 * c['agreement_ci95'][0]:.1f}, {100 * c['agreement_ci95'][1]:.1f}] (50% is a coin); with the "
         f"gripper column left out of its distances, {100 * c['agreement_arm_only']:.1f}% "
-        f"[{100 * c['agreement_arm_only_ci95'][0]:.1f}, {100 * c['agreement_arm_only_ci95'][1]:.1f}].",
+        f"[{100 * c['agreement_arm_only_ci95'][0]:.1f}, {100 * c['agreement_arm_only_ci95'][1]:.1f}]; measured "
+        f"against the consensus reference, {100 * c['agreement_consensus']:.1f}% "
+        f"[{100 * c['agreement_consensus_ci95'][0]:.1f}, {100 * c['agreement_consensus_ci95'][1]:.1f}].",
         "",
         "| retrieval distance | queries | prompted nearer | agreement | prompted vs base | blend vs base "
         "| oracle vs base | reference vs base |",
