@@ -140,7 +140,13 @@ def _missing_ablation_block(tmp_path):
     return ["--ablation-blocks", str(missing)], [str(missing), "no episodes.jsonl"]
 
 
-@pytest.mark.parametrize("bad_input", [_bad_prompt_losses, _missing_ablation_block])
+def _bad_chunk_choice(tmp_path):
+    bad = tmp_path / "choice.json"
+    bad.write_text('{"chunk_choice": {"episodes": [1], "queries": 3}}')
+    return ["--chunk-choice", str(bad)], [str(bad), "chunk_choice lacks", "error.oracle"]
+
+
+@pytest.mark.parametrize("bad_input", [_bad_prompt_losses, _missing_ablation_block, _bad_chunk_choice])
 def test_report_checks_its_inputs_before_the_library_diagnostics(tmp_path, capsys, monkeypatch, bad_input):
     import mapvla.experiments.diagnostics as diagnostics
 

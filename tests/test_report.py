@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from mapvla.eval.stats import pairs_for_power
 from mapvla.experiments.report import dual_pass_ratio, latency_stats, write_report
+from mapvla.shared.errors import InputError
 
 
 def _write(folder, records):
@@ -324,6 +326,39 @@ def test_a_bad_prompt_losses_file_is_named_in_one_line(tmp_path, content, messag
     with pytest.raises(InputError, match=message) as e:
         load_prompt_losses(f)
     assert str(f) in str(e.value) and "\n" not in str(e.value)
+
+
+def _chunk_choice_doc():
+    from mapvla.experiments.chunk_choice import SOURCES, summarize_choices
+
+    rng = np.random.default_rng(0)
+    n = 40
+    a = {f"e_{s}": rng.uniform(0.5, 1.5, n) for s in SOURCES}
+    a["e_oracle"] = np.minimum(a["e_base"], a["e_prompted"])
+    a.update({k: rng.uniform(0, 1, n) for k in ("distance", "alpha", "d_mem", "d_base", "d_mem_arm", "d_base_arm")})
+    a.update({k: rng.uniform(0, 1, n) for k in ("d_mem_cons", "d_base_cons")})
+    a.update(episode=np.repeat([3, 4, 5, 9], 10), task=np.repeat([0, 0, 1, 1], 10), task_keys=np.asarray(["a", "b"]))
+    cc = summarize_choices(a, resamples=50)
+    return {"chunk_choice": {"replan": 5, "horizon": 8, "dataset": "d/held", **cc}}, cc
+
+
+def test_chunk_choice_reaches_the_diagnostics(tmp_path):
+    from mapvla.experiments.report import _ranges, load_chunk_choice
+
+    assert _ranges([9, 3, 4, 5]) == "3-5, 9" and _ranges([1]) == "1"
+    doc, cc = _chunk_choice_doc()
+    f = tmp_path / "choice.json"
+    f.write_text(json.dumps(doc))
+    write_report(tmp_path / "r", {}, "pytest", extra={"chunk_choice": load_chunk_choice(f)})
+    md = (tmp_path / "r" / "report.md").read_text()
+    assert "## 7. Diagnostics" in md and "on `d/held`, episodes 3-5, 9" in md
+    r = cc["error"]["prompted"]
+    lo, hi = (f"{100 * x:+.1f}%" for x in r["ci95"])
+    assert f"| prompted chunk (stage prompt) | {r['mean']:.4f} | {100 * r['rel_to_base']:+.1f}% [{lo}, {hi}] |" in md
+    assert f"agrees with the oracle's choice in {100 * cc['choice']['agreement']:.1f}%" in md
+    with pytest.raises(InputError, match="no 'chunk_choice'"):
+        f.write_text(json.dumps({"prompt_losses": {}}))
+        load_chunk_choice(f)
 
 
 def _timed(variant, machine, policy_ms, load=None):

@@ -195,11 +195,12 @@ def cmd_evaluate(a: argparse.Namespace) -> None:
 
 
 def cmd_report(a: argparse.Namespace) -> None:
-    from mapvla.experiments.report import check_blocks, load_prompt_losses, write_report
+    from mapvla.experiments.report import check_blocks, load_chunk_choice, load_prompt_losses, write_report
 
     sections = {k: getattr(a, k) for k in ("main", "perturbations", "fewshot") if getattr(a, k)}
     # checked before the library's diagnostics run (they take a while)
     losses = [load_prompt_losses(f) for f in a.prompt_losses or []]
+    choice = load_chunk_choice(a.chunk_choice) if a.chunk_choice else None
     if a.ablation_blocks:
         check_blocks(a.ablation_blocks)
     extra = {}
@@ -209,6 +210,8 @@ def cmd_report(a: argparse.Namespace) -> None:
         extra = library_report_extras(a.library)
     if losses:
         extra["prompt_losses"] = losses
+    if choice is not None:
+        extra["chunk_choice"] = choice
     write_report(a.out, sections, a.command_line, extra=extra, ablation_blocks=a.ablation_blocks)
     print(f"report: {Path(a.out) / 'report.md'}")
 
@@ -510,6 +513,11 @@ def build_parser() -> argparse.ArgumentParser:
         nargs="+",
         metavar="FILE",
         help="files of mapvla diagnose --policy --data --out: the prompts' losses on those demonstrations",
+    )
+    s.add_argument(
+        "--chunk-choice",
+        metavar="FILE",
+        help="a file of mapvla diagnose --chunk-choice --out: the ensemble's choice scored open loop",
     )
     s.add_argument("--out", required=True)
     s.set_defaults(func=cmd_report)

@@ -761,6 +761,45 @@ def load_prompt_losses(path: str | os.PathLike) -> dict:
     return {"file": str(f), "prompt_losses": pl}
 
 
+def _ranges(values) -> str:
+    """Sorted integers as runs: ``[0, 1, 2, 5, 7, 8]`` -> ``"0-2, 5, 7-8"``."""
+    vs = sorted({int(v) for v in values})
+    runs: list[list[int]] = []
+    for v in vs:
+        if runs and v == runs[-1][1] + 1:
+            runs[-1][1] = v
+        else:
+            runs.append([v, v])
+    return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs)
+
+
+def load_chunk_choice(path: str | os.PathLike) -> dict:
+    """A ``mapvla diagnose --chunk-choice --out`` file, checked for what the report reads."""
+    from mapvla.experiments.chunk_choice import SOURCES
+
+    f = Path(path)
+    try:
+        doc = json.loads(f.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(
+            f"{f}: no such file (write it with mapvla diagnose --policy P --data D --chunk-choice --out {f})"
+        ) from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise InputError(f"{f}: not a JSON file ({e})") from None
+    cc = doc.get("chunk_choice") if isinstance(doc, dict) else None
+    if not isinstance(cc, dict):
+        raise InputError(f"{f}: no 'chunk_choice' (mapvla diagnose writes it only with --chunk-choice)")
+    missing = [
+        k
+        for k in ("episodes", "queries", "replan", "horizon", "error", "choice", "by_retrieval_distance")
+        if k not in cc
+    ]
+    missing += [f"error.{s}" for s in SOURCES if s not in cc.get("error", {})]
+    if missing:
+        raise InputError(f"{f}: chunk_choice lacks {', '.join(missing)}")
+    return cc
+
+
 def prompt_losses_markdown(runs: list[dict]) -> str:
     """The prompts against the base on demonstrations measured apart from the library (``mapvla diagnose
     --policy --data --out``): per file and granularity, the frame means, the relative change with its 95%
@@ -1169,6 +1208,18 @@ def write_report(
         blocks.setdefault(7, ["## 7. Diagnostics", ""]).extend([tuning_report_markdown(extra["tuning_report"]), ""])
     if extra.get("prompt_losses"):
         blocks.setdefault(7, ["## 7. Diagnostics", ""]).extend([prompt_losses_markdown(extra["prompt_losses"]), ""])
+    if extra.get("chunk_choice"):
+        from mapvla.experiments.chunk_choice import chunk_choice_markdown
+
+        cc = extra["chunk_choice"]
+        blocks.setdefault(7, ["## 7. Diagnostics", ""]).extend(
+            [
+                f"The ensemble's choice, open loop (`mapvla diagnose --chunk-choice` on `{cc.get('dataset', '?')}`, "
+                f"episodes {_ranges(cc['episodes'])}):",
+                "",
+                chunk_choice_markdown(cc),
+            ]
+        )
     if extra.get("diagnostics_markdown"):
         blocks.setdefault(7, ["## 7. Diagnostics", ""]).extend([extra["diagnostics_markdown"], ""])
     if extra.get("videos"):
