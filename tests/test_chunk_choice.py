@@ -12,6 +12,7 @@ from mapvla.experiments.chunk_choice import (
     SOURCES,
     chunk_choice_markdown,
     chunk_choice_on_demos,
+    derived_errors,
     replay_choices,
     summarize_choices,
 )
@@ -44,6 +45,7 @@ def _arrays(rng, n_eps, per_ep, n_tasks=2):
         "d_mem_cons": rng.uniform(0, 1, n),
         "d_base_cons": rng.uniform(0, 1, n),
         "e_consensus": rng.uniform(0.1, 2.0, n),
+        "d_chunks": rng.uniform(0, 0.2, n),
         "task_keys": np.asarray([f"t{k}" for k in range(n_tasks)]),
     }
 
@@ -82,6 +84,15 @@ def test_summary_matches_brute_force(seed, n_eps, per_ep, ties):
         lo, hi = c["agreement_ci95"]
         assert (math.isnan(lo) and math.isnan(hi)) or lo <= hi
     assert c["leans_prompted"] == pytest.approx(np.mean(a["alpha"] > 0.5))
+    # the derived choices, query by query
+    for q in range(n):
+        hard = a["e_prompted"][q] if a["d_mem"][q] < a["d_base"][q] else a["e_base"][q]
+        x = a["d_base_cons"][q] - a["d_mem_cons"][q]
+        al = 1 / (1 + math.exp(-x))
+        bc = al * a["e_prompted"][q] + (1 - al) * a["e_base"][q] - al * (1 - al) * a["d_chunks"][q]
+        assert derived_errors(a)["hard"][q] == pytest.approx(hard)
+        assert derived_errors(a)["blend_consensus"][q] == pytest.approx(bc)
+    assert s["error"]["hard"]["mean"] == pytest.approx(np.mean(derived_errors(a)["hard"]))
     # the distance bins partition the queries; per-task counts too
     assert sum(r["queries"] for r in s["by_retrieval_distance"]) == n
     assert sum(v["queries"] for v in s["per_task"].values()) == n
@@ -115,6 +126,11 @@ def test_replay_records_consistent_queries(setup):
     expected = [1 / (1 + math.exp(-x)) if x >= 0 else math.exp(x) / (1 + math.exp(x)) for x in d]
     np.testing.assert_allclose(a["alpha"], expected, rtol=1e-6, atol=1e-12)
     assert np.all(a["d_mem_arm"] <= a["d_mem"] + 1e-12)
+    # the blend's error follows from the two chunks' errors and distance (what the derived choices rely on)
+    blend = (
+        a["alpha"] * a["e_prompted"] + (1 - a["alpha"]) * a["e_base"] - a["alpha"] * (1 - a["alpha"]) * a["d_chunks"]
+    )
+    np.testing.assert_allclose(a["e_blend"], blend, rtol=1e-4, atol=1e-7)
     # reproducible: the noise is seeded by the episode
     b = replay_choices(policy, lib, heldout, replan=4)
     for k in ("e_base", "e_prompted", "e_blend", "alpha", "distance"):

@@ -97,7 +97,9 @@ def test_chunk_choice_on_a_heldout_demonstration(pipeline, tmp_path, capsys):
     main([*argv, "--episodes", "2", "--out", str(out)])
     cc = json.loads(out.read_text())["chunk_choice"]
     assert cc["episodes"] == [2] and cc["replan"] == 5 and cc["queries"] == len(range(0, len(episodes[2]) - 3, 5))
-    assert set(cc["error"]) == {"base", "prompted", "blend", "oracle", "reference"}
+    from mapvla.experiments.chunk_choice import DERIVED, SOURCES
+
+    assert set(cc["error"]) == set(SOURCES + DERIVED)
     assert "oracle choice" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main([*argv, "--episodes", "1"])

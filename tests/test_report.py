@@ -336,7 +336,7 @@ def _chunk_choice_doc():
     a = {f"e_{s}": rng.uniform(0.5, 1.5, n) for s in SOURCES}
     a["e_oracle"] = np.minimum(a["e_base"], a["e_prompted"])
     a.update({k: rng.uniform(0, 1, n) for k in ("distance", "alpha", "d_mem", "d_base", "d_mem_arm", "d_base_arm")})
-    a.update({k: rng.uniform(0, 1, n) for k in ("d_mem_cons", "d_base_cons")})
+    a.update({k: rng.uniform(0, 1, n) for k in ("d_mem_cons", "d_base_cons", "d_chunks")})
     a.update(episode=np.repeat([3, 4, 5, 9], 10), task=np.repeat([0, 0, 1, 1], 10), task_keys=np.asarray(["a", "b"]))
     cc = summarize_choices(a, resamples=50)
     return {"chunk_choice": {"replan": 5, "horizon": 8, "dataset": "d/held", **cc}}, cc

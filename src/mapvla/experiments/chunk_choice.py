@@ -26,6 +26,9 @@ from mapvla.shared.errors import InputError
 
 #: the chunk sources scored against the demonstrator's actions, in table order
 SOURCES = ("base", "prompted", "blend", "oracle", "reference", "consensus")
+#: other choices between the same two chunks, scored from the recorded errors and distances (a blend's error
+#: follows from the two chunks' errors and their distance to each other, see :func:`_blend_error`)
+DERIVED = ("hard", "blend_consensus", "hard_consensus")
 #: how many demonstrations the consensus reference averages (their nearest windows, one per demonstration)
 CONSENSUS_DEMOS = 5
 SOURCE_NAMES = {
@@ -35,6 +38,9 @@ SOURCE_NAMES = {
     "oracle": "better of the two chunks (oracle choice)",
     "reference": "retrieved reference actions",
     "consensus": f"consensus reference (mean of the {CONSENSUS_DEMOS} nearest demos' actions)",
+    "hard": "the chunk nearer the reference, unblended",
+    "blend_consensus": "blend, alpha from the consensus reference",
+    "hard_consensus": "the chunk nearer the consensus reference, unblended",
 }
 
 
@@ -76,7 +82,9 @@ def replay_choices(policy, library, episodes: Sequence, *, replan: int = 5, temp
     h = policy.action_horizon
     cols: dict[str, list] = {k: [] for k in ("episode", "task", "frame", "stage", "distance", "alpha")}
     cols.update({f"e_{s}": [] for s in SOURCES})
-    cols.update({k: [] for k in ("d_mem", "d_base", "d_mem_arm", "d_base_arm", "d_mem_cons", "d_base_cons")})
+    cols.update(
+        {k: [] for k in ("d_mem", "d_base", "d_mem_arm", "d_base_arm", "d_mem_cons", "d_base_cons", "d_chunks")}
+    )
     per_demo: dict[int, list] = {}
     for ep in episodes:
         agent.reset(_identity(library, ep), seed=int(ep.episode_index))
@@ -121,6 +129,7 @@ def replay_choices(policy, library, episodes: Sequence, *, replan: int = 5, temp
             cols["d_base_arm"].append(_sq(base[:, :-1], ref[:, :-1]))
             cols["d_mem_cons"].append(_sq(prompted, cons))
             cols["d_base_cons"].append(_sq(base, cons))
+            cols["d_chunks"].append(_sq(prompted, base))
     arrays = {k: np.asarray(v) for k, v in cols.items()}
     if len(arrays["frame"]) == 0:
         raise InputError(f"no query of these episodes has {h} actions after it (episodes shorter than the horizon)")
@@ -162,6 +171,26 @@ def _sq(a, b) -> float:
     return float(np.sum(d * d))
 
 
+def _blend_error(alpha, e_prompted, e_base, d_chunks):
+    """Squared error of ``alpha * prompted + (1 - alpha) * base`` from the chunks' own squared errors and their
+    squared distance to each other: ``a e_p + (1 - a) e_b - a (1 - a) |p - b|^2`` (exact for squared L2)."""
+    a = np.asarray(alpha, dtype=np.float64)
+    return a * e_prompted + (1 - a) * e_base - a * (1 - a) * d_chunks
+
+
+def derived_errors(arrays: dict) -> dict[str, np.ndarray]:
+    """Per-query errors of the :data:`DERIVED` choices."""
+    from mapvla.online.ensemble import stable_sigmoid
+
+    ep, eb = arrays["e_prompted"], arrays["e_base"]
+    alpha_c = stable_sigmoid(np.asarray(arrays["d_base_cons"] - arrays["d_mem_cons"], dtype=np.float64))
+    return {
+        "hard": np.where(arrays["d_mem"] < arrays["d_base"], ep, eb),
+        "blend_consensus": _blend_error(alpha_c, ep, eb, arrays["d_chunks"]),
+        "hard_consensus": np.where(arrays["d_mem_cons"] < arrays["d_base_cons"], ep, eb),
+    }
+
+
 def _bootstrap(groups: list[np.ndarray], stat, resamples: int, rng) -> list[float]:
     """95% percentile interval of ``stat(indices)`` over resampled groups (episodes); resamples where the
     statistic is undefined (nan: e.g. no query with an oracle choice) are left out, all of them: [nan, nan]."""
@@ -185,6 +214,7 @@ def summarize_choices(arrays: dict, *, resamples: int = 2000, seed: int = 0, bin
     ep = arrays["episode"]
     groups = [np.flatnonzero(ep == e) for e in np.unique(ep)]
     e = {s: arrays[f"e_{s}"] for s in SOURCES}
+    e.update(derived_errors(arrays))
     oracle_prompted = e["prompted"] < e["base"]
     decided = e["prompted"] != e["base"]
     lean = arrays["alpha"] > 0.5
@@ -211,7 +241,7 @@ def summarize_choices(arrays: dict, *, resamples: int = 2000, seed: int = 0, bin
                 "rel_to_base": rel(s)(all_idx),
                 "ci95": _bootstrap(groups, rel(s), resamples, rng) if s != "base" else [0.0, 0.0],
             }
-            for s in SOURCES
+            for s in SOURCES + DERIVED
         },
         "choice": {
             "prompted_better": float(oracle_prompted[decided].mean()),
@@ -285,7 +315,9 @@ def chunk_choice_markdown(d: dict) -> str:
         "| chunk | mean squared error | vs base [95% CI] |",
         "|---|---|---|",
     ]
-    for s in SOURCES:
+    for s in SOURCES + DERIVED:
+        if s not in d["error"]:
+            continue
         r = d["error"][s]
         ci = "" if s == "base" else f"{_pct(r['rel_to_base'])} [{_pct(r['ci95'][0])}, {_pct(r['ci95'][1])}]"
         lines.append(f"| {SOURCE_NAMES[s]} | {r['mean']:.4f} | {ci} |")
