@@ -96,6 +96,7 @@ def test_chunk_choice_on_a_heldout_demonstration(pipeline, tmp_path, capsys):
     argv = ["diagnose", "--library", str(tmp_path / "mem"), "--policy", ck, "--data", str(DATA), "--chunk-choice"]
     main([*argv, "--episodes", "2", "--out", str(out)])
     cc = json.loads(out.read_text())["chunk_choice"]
+    assert cc["library"] == str(tmp_path / "mem") and cc["policy"] == ck
     assert cc["episodes"] == [2] and cc["replan"] == 5 and cc["queries"] == len(range(0, len(episodes[2]) - 3, 5))
     from mapvla.experiments.chunk_choice import DERIVED, SOURCES
 

@@ -349,9 +349,13 @@ def test_chunk_choice_reaches_the_diagnostics(tmp_path):
     doc, cc = _chunk_choice_doc()
     f = tmp_path / "choice.json"
     f.write_text(json.dumps(doc))
-    write_report(tmp_path / "r", {}, "pytest", extra={"chunk_choice": load_chunk_choice(f)})
+    other = dict(doc["chunk_choice"], library="lib/b", dataset="d/other")
+    g = tmp_path / "choice-b.json"
+    g.write_text(json.dumps({"chunk_choice": other}))
+    write_report(tmp_path / "r", {}, "pytest", extra={"chunk_choice": [load_chunk_choice(f), load_chunk_choice(g)]})
     md = (tmp_path / "r" / "report.md").read_text()
-    assert "## 7. Diagnostics" in md and "on `d/held`, episodes 3-5, 9" in md
+    assert "## 7. Diagnostics" in md and "demonstrations `d/held`, episodes 3-5, 9" in md
+    assert "library `lib/b`, demonstrations `d/other`" in md
     r = cc["error"]["prompted"]
     lo, hi = (f"{100 * x:+.1f}%" for x in r["ci95"])
     assert f"| prompted chunk (stage prompt) | {r['mean']:.4f} | {100 * r['rel_to_base']:+.1f}% [{lo}, {hi}] |" in md

@@ -200,7 +200,7 @@ def cmd_report(a: argparse.Namespace) -> None:
     sections = {k: getattr(a, k) for k in ("main", "perturbations", "fewshot") if getattr(a, k)}
     # checked before the library's diagnostics run (they take a while)
     losses = [load_prompt_losses(f) for f in a.prompt_losses or []]
-    choice = load_chunk_choice(a.chunk_choice) if a.chunk_choice else None
+    choices = [load_chunk_choice(f) for f in a.chunk_choice or []]
     if a.ablation_blocks:
         check_blocks(a.ablation_blocks)
     extra = {}
@@ -210,8 +210,8 @@ def cmd_report(a: argparse.Namespace) -> None:
         extra = library_report_extras(a.library)
     if losses:
         extra["prompt_losses"] = losses
-    if choice is not None:
-        extra["chunk_choice"] = choice
+    if choices:
+        extra["chunk_choice"] = choices
     write_report(a.out, sections, a.command_line, extra=extra, ablation_blocks=a.ablation_blocks)
     print(f"report: {Path(a.out) / 'report.md'}")
 
@@ -250,7 +250,8 @@ def cmd_diagnose(a: argparse.Namespace) -> None:
         if a.chunk_choice:
             from mapvla.experiments.chunk_choice import chunk_choice_markdown, chunk_choice_on_demos
 
-            cc = dict(chunk_choice_on_demos(policy, lib, eps, replan=a.replan), dataset=str(a.data))
+            cc = chunk_choice_on_demos(policy, lib, eps, replan=a.replan)
+            cc = dict(cc, dataset=str(a.data), library=str(a.library), policy=str(a.policy))
             out["chunk_choice"] = cc
             print(chunk_choice_markdown(cc), file=sys.stderr)
     print(json.dumps(out, indent=2))
@@ -516,8 +517,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument(
         "--chunk-choice",
+        nargs="+",
         metavar="FILE",
-        help="a file of mapvla diagnose --chunk-choice --out: the ensemble's choice scored open loop",
+        help="files of mapvla diagnose --chunk-choice --out: the ensemble's choice scored open loop",
     )
     s.add_argument("--out", required=True)
     s.set_defaults(func=cmd_report)

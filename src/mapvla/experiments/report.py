@@ -1211,15 +1211,16 @@ def write_report(
     if extra.get("chunk_choice"):
         from mapvla.experiments.chunk_choice import chunk_choice_markdown
 
-        cc = extra["chunk_choice"]
-        blocks.setdefault(7, ["## 7. Diagnostics", ""]).extend(
-            [
-                f"The ensemble's choice, open loop (`mapvla diagnose --chunk-choice` on `{cc.get('dataset', '?')}`, "
-                f"episodes {_ranges(cc['episodes'])}):",
-                "",
-                chunk_choice_markdown(cc),
-            ]
-        )
+        for cc in extra["chunk_choice"]:
+            lib = f"library `{cc['library']}`, " if cc.get("library") else ""
+            blocks.setdefault(7, ["## 7. Diagnostics", ""]).extend(
+                [
+                    f"The ensemble's choice, open loop (`mapvla diagnose --chunk-choice`; {lib}demonstrations "
+                    f"`{cc.get('dataset', '?')}`, episodes {_ranges(cc['episodes'])}):",
+                    "",
+                    chunk_choice_markdown(cc),
+                ]
+            )
     if extra.get("diagnostics_markdown"):
         blocks.setdefault(7, ["## 7. Diagnostics", ""]).extend([extra["diagnostics_markdown"], ""])
     if extra.get("videos"):
