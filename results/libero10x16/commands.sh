@@ -159,3 +159,18 @@ mapvla report --main results/libero10x16/eval --perturbations results/libero10x1
   --library artifacts/memory-libero10x16 --prompt-losses results/libero10x16/prompt_losses_fresh.json \
   --out results/report
 cp results/report/experiment.json results/experiment.json
+# 2026-12-24: the ensemble's choice scored open loop on the 20 held-out demonstrations (the last 2 of each
+# task; the dataset rebuilt by its collect command: every episode's arrays match the manifest's checksums,
+# the video bytes do not), for the lr 3e-4 library and the main run's (lr 3e-3); 2.3 min each on the
+# family-26 EPYC beside the few-shot training
+H="14 15 30 31 46 47 62 63 78 79 94 95 110 111 126 127 142 143 158 159"
+mapvla diagnose --library artifacts/memory-libero10x16-lr3e-4 --policy artifacts/pi0tiny-libero10x16/checkpoint \
+  --data runs/data/libero10 --episodes $H --chunk-choice --out results/libero10x16/lr3e-4/chunk_choice.json
+mapvla diagnose --library artifacts/memory-libero10x16 --policy artifacts/pi0tiny-libero10x16/checkpoint \
+  --data runs/data/libero10 --episodes $H --chunk-choice --out results/libero10x16/chunk_choice.json
+mapvla report --main results/libero10x16/eval --perturbations results/libero10x16/lr3e-4/perturbations \
+  --ablation-blocks results/libero10x16/lr3e-4/eval results/libero10x16/lr3e-4/eval-b \
+  --library artifacts/memory-libero10x16 --prompt-losses results/libero10x16/prompt_losses_fresh.json \
+  --chunk-choice results/libero10x16/chunk_choice.json results/libero10x16/lr3e-4/chunk_choice.json \
+  --out results/report
+cp results/report/experiment.json results/experiment.json
