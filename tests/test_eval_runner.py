@@ -101,6 +101,10 @@ def test_init_state_selection():
     units = plan_units([BASE], Protocol(tasks=(5,), seeds=(7, 8), trials=2, first_trial=4))
     assert [u.key for u in units] == ["base|5|7|4", "base|5|7|5", "base|5|8|4", "base|5|8|5"]
     assert {u.group for u in units} == {5}
+    # pair by pair: both arms of an init state before the next one (a stopped run leaves whole pairs)
+    two = plan_units([BASE, Variant("mapvla", "p", "mapvla", "l")], Protocol(tasks=(1, 2), seeds=(7,), trials=2))
+    assert [u.key for u in two[:4]] == ["base|1|7|0", "mapvla|1|7|0", "base|1|7|1", "mapvla|1|7|1"]
+    assert len(two) == 8 and [u.group for u in two] == [1] * 4 + [2] * 4
     assert "init states 4..5" in Protocol(trials=2, first_trial=4).describe()
 
 

@@ -138,12 +138,15 @@ def read_episodes(path: str | os.PathLike) -> list[dict]:
 
 
 def plan_units(variants: Sequence[Variant], protocol: Protocol) -> list[Unit]:
+    """Every episode of the request, pair by pair: all variants of one (task, seed, init state) before the
+    next one, so that an evaluation stopped part-way leaves whole pairs (workers take a task's units in this
+    order, see :mod:`mapvla.jobs.runner`) rather than one arm's episodes without the other's."""
     return [
         Unit(v.name, t, s, i)
-        for v in variants
         for t in protocol.tasks
         for s in protocol.seeds
         for i in protocol.trial_ids()
+        for v in variants
     ]
 
 
