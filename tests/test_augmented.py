@@ -210,3 +210,31 @@ def test_random_prompt_control_replaces_the_library_prompt(setup, mode):
     torch.testing.assert_close(a._prompt("stage", stage).norm(dim=-1), lib_v.norm(dim=-1))
     with pytest.raises(ValueError, match="unknown prompts 'shuffled'"):
         AugmentConfig(prompts="shuffled")
+
+
+def test_independent_noise_keeps_the_base_pass_and_draws_the_prompted_one_apart(setup):
+    """noise="independent": the base pass still gets the base mode's noise query after query (the pairing with
+    the base arm holds), the prompted pass its own draw, so the prompted chunk differs from the shared-noise one."""
+    policy, lib, eps = setup
+    ep = eps[1]
+    key = lib.tasks[lib.task_position(ep.instruction)].key
+    queries = range(0, 12, 4)
+
+    def run(cfg):
+        agent = MemoryAugmentedPolicy(policy, lib, cfg)
+        agent.reset(key, seed=5)
+        out = []
+        for t in queries:
+            chunk = agent.act(obs_of(ep, t))
+            out.append(dict(agent.last_chunks, chunk=chunk))
+        return out
+
+    base = run(AugmentConfig(mode="base"))
+    shared = run(AugmentConfig(mode="mapvla"))
+    independent = run(AugmentConfig(mode="mapvla", noise="independent"))
+    for q in range(len(queries)):
+        np.testing.assert_allclose(shared[q]["base"], base[q]["chunk"], atol=1e-5)
+        np.testing.assert_allclose(independent[q]["base"], base[q]["chunk"], atol=1e-5)
+        assert not np.allclose(independent[q]["prompted"], shared[q]["prompted"], atol=1e-4)
+    with pytest.raises(ValueError, match="unknown noise"):
+        AugmentConfig(noise="fresh")

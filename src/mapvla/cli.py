@@ -250,7 +250,7 @@ def cmd_diagnose(a: argparse.Namespace) -> None:
         if a.chunk_choice:
             from mapvla.experiments.chunk_choice import chunk_choice_markdown, chunk_choice_on_demos
 
-            cc = chunk_choice_on_demos(policy, lib, eps, replan=a.replan)
+            cc = chunk_choice_on_demos(policy, lib, eps, replan=a.replan, noise=a.noise)
             cc = dict(cc, dataset=str(a.data), library=str(a.library), policy=str(a.policy))
             out["chunk_choice"] = cc
             print(chunk_choice_markdown(cc), file=sys.stderr)
@@ -552,6 +552,12 @@ def build_parser() -> argparse.ArgumentParser:
         "ensemble's choice between base and prompted chunk against the demonstrator's actions",
     )
     s.add_argument("--replan", type=int, default=5, help="--chunk-choice: frames between queries (as evaluated)")
+    s.add_argument(
+        "--noise",
+        choices=("shared", "independent"),
+        default="shared",
+        help="--chunk-choice: one noise draw for the base and prompted passes (the default) or one each",
+    )
     s.set_defaults(func=cmd_diagnose)
     return p
 

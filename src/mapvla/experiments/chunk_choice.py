@@ -56,7 +56,9 @@ def _check_heldout(library, episodes) -> None:
                     )
 
 
-def replay_choices(policy, library, episodes: Sequence, *, replan: int = 5, temperature: float = 1.0) -> dict:
+def replay_choices(
+    policy, library, episodes: Sequence, *, replan: int = 5, temperature: float = 1.0, noise: str = "shared"
+) -> dict:
     """Replay ``episodes`` (with images, not in ``library``) open loop; per-query arrays (see module doc).
 
     A query every ``replan`` frames, as in evaluation; queries whose ``H`` demonstrator actions run past the
@@ -78,7 +80,7 @@ def replay_choices(policy, library, episodes: Sequence, *, replan: int = 5, temp
                 f"episode {ep.episode_index}: no {missing} images (the policy reads {policy.config.cameras})"
             )
     _check_heldout(library, episodes)
-    agent = MemoryAugmentedPolicy(policy, library, AugmentConfig(mode="mapvla", temperature=temperature))
+    agent = MemoryAugmentedPolicy(policy, library, AugmentConfig(mode="mapvla", temperature=temperature, noise=noise))
     h = policy.action_horizon
     cols: dict[str, list] = {k: [] for k in ("episode", "task", "frame", "stage", "distance", "alpha")}
     cols.update({f"e_{s}": [] for s in SOURCES})
@@ -290,14 +292,13 @@ def summarize_choices(arrays: dict, *, resamples: int = 2000, seed: int = 0, bin
     return out
 
 
-def chunk_choice_on_demos(policy, library, episodes: Sequence, *, replan: int = 5, resamples: int = 2000) -> dict:
+def chunk_choice_on_demos(
+    policy, library, episodes: Sequence, *, replan: int = 5, noise: str = "shared", resamples: int = 2000
+) -> dict:
     """:func:`replay_choices` then :func:`summarize_choices`, with the replay's settings (JSON-able)."""
-    arrays = replay_choices(policy, library, episodes, replan=replan)
-    return {
-        "replan": int(replan),
-        "horizon": int(policy.action_horizon),
-        **summarize_choices(arrays, resamples=resamples),
-    }
+    arrays = replay_choices(policy, library, episodes, replan=replan, noise=noise)
+    summary = summarize_choices(arrays, resamples=resamples)
+    return {"replan": int(replan), "horizon": int(policy.action_horizon), "noise": noise, **summary}
 
 
 def _pct(x) -> str:
@@ -307,9 +308,10 @@ def _pct(x) -> str:
 def chunk_choice_markdown(d: dict) -> str:
     """The summary as markdown: the error table and the choice table."""
     c = d["choice"]
+    noise = "one noise draw for both passes" if d.get("noise", "shared") == "shared" else "a noise draw per pass"
     lines = [
         f"Open-loop replay of {len(d['episodes'])} held-out demonstrations, {d['queries']} queries (every "
-        f"{d['replan']} frames, chunks of {d['horizon']}); squared error to the demonstrator's next actions, "
+        f"{d['replan']} frames, chunks of {d['horizon']}, {noise}); squared error to the demonstrator's next actions, "
         "relative to the base chunk, 95% bootstrap over episodes.",
         "",
         "| chunk | mean squared error | vs base [95% CI] |",

@@ -36,6 +36,10 @@ NORMALIZE = ("none", "action_std")
 # prompts stay zero). The control keeps the size of the perturbation and the ensemble's reference-guided
 # choice between two chunks, and takes away what the tuning learned
 PROMPTS = ("library", "random")
+# the noise of mapvla mode's two passes: "shared" (one draw for both, the same as the base mode's: the blend then
+# compares the prompts, not two random draws) or "independent" (the prompted pass gets its own draw, from a
+# second generator, so the base pass keeps the base mode's noise: the blend then also chooses between samples)
+NOISE = ("shared", "independent")
 
 
 @dataclass(frozen=True)
@@ -46,6 +50,7 @@ class AugmentConfig:
     num_steps: int | None = None  # Euler steps; None: the policy's default
     normalize: str = "none"  # ensemble distance: "none" (the paper) or "action_std" (see NORMALIZE)
     prompts: str = "library"  # "library" (the method) or "random" (a control, see PROMPTS)
+    noise: str = "shared"  # mapvla mode's two passes: "shared" or "independent" (see NOISE)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -56,6 +61,12 @@ class AugmentConfig:
             raise ValueError(f"unknown normalize {self.normalize!r}; choose one of {NORMALIZE}")
         if self.prompts not in PROMPTS:
             raise ValueError(f"unknown prompts {self.prompts!r}; choose one of {PROMPTS}")
+        if self.noise not in NOISE:
+            raise ValueError(f"unknown noise {self.noise!r}; choose one of {NOISE}")
+
+
+#: offset of the second generator's seed (``noise="independent"``): any fixed value apart from the episode seeds
+_SECOND_NOISE = 0x9E3779B9
 
 
 def random_prompt_like(prompt: torch.Tensor, seed: int) -> torch.Tensor:
@@ -92,6 +103,7 @@ class MemoryAugmentedPolicy:
         self.stage = 0
         self.history: list[np.ndarray] = []
         self.generator = torch.Generator().manual_seed(0)
+        self.generator2 = torch.Generator().manual_seed(_SECOND_NOISE)
         self.last_info: dict = {}
         # the mapvla mode's two chunks and the reference of the last query, for open-loop diagnostics
         # (mapvla.experiments.chunk_choice); kept out of last_info, which is logged and sent to clients
@@ -123,6 +135,7 @@ class MemoryAugmentedPolicy:
         self.stage = 0
         self.history = []
         self.generator = torch.Generator().manual_seed(int(seed))
+        self.generator2 = torch.Generator().manual_seed(_SECOND_NOISE + int(seed))
         self.last_info = {}
         self.last_chunks = {}
 
@@ -183,7 +196,12 @@ class MemoryAugmentedPolicy:
                 torch.cat([base.tokens, base.tokens + v.to(base.tokens.dtype)]),
                 torch.cat([base.mask, base.mask]),
             )
-            out = pol.sample_actions(both, inp.repeat(2), noise.repeat(2, 1, 1), steps).cpu().numpy()
+            if self.config.noise == "shared":
+                noises = noise.repeat(2, 1, 1)
+            else:
+                second = torch.randn((1, pol.action_horizon, pol.action_dim), generator=self.generator2)
+                noises = torch.cat([noise, second.to(pol.device)])
+            out = pol.sample_actions(both, inp.repeat(2), noises, steps).cpu().numpy()
             a_base, a_mem = out[0], out[1]
             self.last_chunks = {"base": a_base, "prompted": a_mem, "reference": ref}
             chunk, alpha = ensemble(a_mem, a_base, ref, temperature=self.config.temperature, scale=self.action_scale())
