@@ -176,6 +176,19 @@ def test_a_tag_names_the_memory_mode_variants_only():
     ]  # fmt: skip
 
 
+def test_independent_noise_is_a_variant_of_the_full_method_only(capsys):
+    a = evaluate_args(
+        "--policy", POLICY, "--library", LIBRARY, "--modes", "base", "stage", "mapvla", "--noise", "independent",
+    )  # fmt: skip
+    vs = {v.name: v for v in _evaluate_variants(a)}
+    assert list(vs) == ["base", "stage", "mapvla+independent"]
+    assert vs["mapvla+independent"].noise == "independent" and vs["stage"].noise == vs["base"].noise == "shared"
+    argv = ["evaluate", "--policy", POLICY, "--modes", "base", "--noise", "independent", "--out", "x"]
+    with pytest.raises(SystemExit):
+        main(argv)
+    assert "--modes has no mapvla" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     "tag, modes, message",
     [
@@ -183,6 +196,7 @@ def test_a_tag_names_the_memory_mode_variants_only():
         ("x@y", ["mapvla"], "letters, digits"),
         ("random", ["mapvla"], "reserved"),
         ("action_std", ["mapvla"], "reserved"),
+        ("independent", ["mapvla"], "reserved"),
         ("new", ["base"], "--modes base has none"),
     ],
 )

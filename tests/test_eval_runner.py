@@ -74,6 +74,8 @@ def test_variant_mistakes_are_one_line_errors(tmp_path):
         ([Variant("x", POLICY, perturbation="fog")], r"variant 'x': unknown perturbation 'fog'"),
         ([Variant("x", POLICY, temperature=0.0)], r"temperature 0.0; must be > 0"),
         ([Variant("x", POLICY, normalize="zscore")], r"variant 'x': normalize 'zscore' is unknown; allowed: none"),
+        ([Variant("x", POLICY, noise="fresh")], r"variant 'x': noise 'fresh' is unknown; allowed: shared"),
+        ([Variant("x", POLICY, noise="independent")], r"noise 'independent' concerns mapvla mode's two passes"),
         ([Variant("x", "", server="http://host:1")], r"server 'http://host:1'; must be a ws:// or wss:// URL"),
         ([], r"variants: none given"),
     ]

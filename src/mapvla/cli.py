@@ -107,15 +107,15 @@ def _check_tag(a: argparse.Namespace) -> str | None:
     policy is its own paired variant in a folder that already holds ``mapvla``."""
     import re
 
-    from mapvla.online.augmented import NORMALIZE, PROMPTS
+    from mapvla.online.augmented import NOISE, NORMALIZE, PROMPTS
 
     tag = getattr(a, "tag", None)
     if tag is None:
         return None
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", tag):
         raise UserError(f"--tag {tag!r}: letters, digits, '_', '.' and '-' only (it becomes part of variant names)")
-    if tag in (*NORMALIZE, *PROMPTS):
-        raise UserError(f"--tag {tag!r}: reserved (a --normalize or --prompts setting of that name exists)")
+    if tag in (*NORMALIZE, *PROMPTS, *NOISE):
+        raise UserError(f"--tag {tag!r}: reserved (a --normalize, --prompts or --noise setting of that name exists)")
     if all(m == "base" for m in a.modes):
         raise UserError("--tag names the memory-mode variants (mapvla+TAG); --modes base has none")
     return tag
@@ -128,9 +128,12 @@ def _evaluate_variants(a: argparse.Namespace) -> list:
 
     tag = _check_tag(a)
 
+    noise = getattr(a, "noise", "shared")
+
     def name(mode: str, norm: str, pert: str, prompts: str = "library") -> str:
         n = mode if norm == "none" else f"{mode}+{norm}"
         n = n if prompts == "library" else f"{n}+{prompts}"
+        n = n if noise == "shared" or mode != "mapvla" else f"{n}+{noise}"
         n = n if tag is None or mode == "base" else f"{n}+{tag}"
         return n if pert == "none" else f"{n}@{pert}"
 
@@ -152,6 +155,7 @@ def _evaluate_variants(a: argparse.Namespace) -> list:
             a.temperature,
             normalize=n,
             prompts=pr,
+            noise=noise if m == "mapvla" else "shared",
         )
         for p in a.perturbations
         for m in a.modes
@@ -169,6 +173,10 @@ def cmd_evaluate(a: argparse.Namespace) -> None:
         raise UserError("--policy is required (or --server ws://HOST:PORT to evaluate a running server)")
     if a.server is not None and a.normalize != ["none"]:
         raise UserError("--normalize is the server's setting with --server (mapvla serve --normalize ...)")
+    if a.server is not None and a.noise != "shared":
+        raise UserError("--noise independent is evaluated in process, not through --server")
+    if a.noise != "shared" and "mapvla" not in a.modes:
+        raise UserError("--noise concerns the mapvla mode's two passes; --modes has no mapvla")
     if a.server is not None and a.prompts != ["library"]:
         raise UserError("--prompts random is evaluated in process, not through --server")
     variants = _evaluate_variants(a)
@@ -464,6 +472,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=NORMALIZE,
         help="ensemble distance (mapvla): none (the paper) and/or action_std (each dimension over the demos' "
         "action std); several give one paired variant each",
+    )
+    s.add_argument(
+        "--noise",
+        default="shared",
+        choices=("shared", "independent"),
+        help="mapvla's two passes: one noise draw for both (the default: the blend compares the prompts) or one "
+        "each (the blend also chooses between two samples); independent makes the variant mapvla+independent",
     )
     s.add_argument(
         "--prompts",

@@ -80,6 +80,7 @@ class Variant:
     server: str | None = None
     normalize: str = "none"  # the ensemble's distance (mapvla mode): "none" (the paper) or "action_std"
     prompts: str = "library"  # "library" (the tuned prompts) or "random" (the same-norm random control)
+    noise: str = "shared"  # mapvla mode's two passes: one noise draw ("shared") or one each ("independent")
 
 
 @dataclass(frozen=True)
@@ -179,7 +180,7 @@ def protocol_identity(protocol: Protocol | dict) -> dict:
 def _variant_identity(v: dict) -> dict:
     d = {
         k: v.get(k, getattr(Variant, k, None))
-        for k in ("policy", "mode", "library", "perturbation", "temperature", "normalize", "prompts")
+        for k in ("policy", "mode", "library", "perturbation", "temperature", "normalize", "prompts", "noise")
     }
     d["server"] = v.get("server")
     for k in ("policy", "library"):
@@ -198,7 +199,7 @@ def check_evaluation(
 
     ``init_states``: the number of init states of each task of the suite (default: read from LIBERO)."""
     from mapvla.envs.perturbations import get_perturbation
-    from mapvla.online.augmented import MODES, NORMALIZE, PROMPTS
+    from mapvla.online.augmented import MODES, NOISE, NORMALIZE, PROMPTS
 
     if not variants:
         raise EvaluationError("variants: none given; evaluate needs at least one")
@@ -244,6 +245,10 @@ def check_evaluation(
             raise EvaluationError(f"{where}: normalize {v.normalize!r} is unknown; allowed: {', '.join(NORMALIZE)}")
         if v.prompts not in PROMPTS:
             raise EvaluationError(f"{where}: prompts {v.prompts!r} is unknown; allowed: {', '.join(PROMPTS)}")
+        if v.noise not in NOISE:
+            raise EvaluationError(f"{where}: noise {v.noise!r} is unknown; allowed: {', '.join(NOISE)}")
+        if v.noise != "shared" and v.mode != "mapvla":
+            raise EvaluationError(f"{where}: noise {v.noise!r} concerns mapvla mode's two passes, not {v.mode!r}")
         if v.prompts != "library" and v.mode == "base":
             raise EvaluationError(f"{where}: prompts {v.prompts!r} needs a mode with prompts, not 'base'")
         try:
@@ -472,7 +477,9 @@ class EvalWorker:
         agent = MemoryAugmentedPolicy(
             policy,
             library,
-            AugmentConfig(mode=v.mode, temperature=v.temperature, normalize=v.normalize, prompts=v.prompts),
+            AugmentConfig(
+                mode=v.mode, temperature=v.temperature, normalize=v.normalize, prompts=v.prompts, noise=v.noise
+            ),
         )
         return agent, library is not None
 
