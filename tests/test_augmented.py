@@ -238,3 +238,26 @@ def test_independent_noise_keeps_the_base_pass_and_draws_the_prompted_one_apart(
         assert not np.allclose(independent[q]["prompted"], shared[q]["prompted"], atol=1e-4)
     with pytest.raises(ValueError, match="unknown noise"):
         AugmentConfig(noise="fresh")
+
+
+def test_zero_prompts_control_is_the_base_policy_in_every_pass(setup):
+    """prompts="zero": the stage mode's chunk is the base's (same noise); with independent noise the full
+    method's prompted pass is the base policy under the second draw (nothing learnt is left in it)."""
+    policy, lib, eps = setup
+    ep = eps[0]
+    key = lib.tasks[lib.task_position(ep.instruction)].key
+    outs = {}
+    for name, cfg in {
+        "base": AugmentConfig(mode="base"),
+        "stage0": AugmentConfig(mode="stage", prompts="zero"),
+        "ind0": AugmentConfig(mode="mapvla", prompts="zero", noise="independent"),
+        "ind": AugmentConfig(mode="mapvla", noise="independent"),
+    }.items():
+        agent = MemoryAugmentedPolicy(policy, lib, cfg)
+        agent.reset(key, seed=9)
+        outs[name] = (agent.act(obs_of(ep, 4)), dict(agent.last_chunks))
+    np.testing.assert_allclose(outs["stage0"][0], outs["base"][0], atol=1e-5)
+    np.testing.assert_allclose(outs["ind0"][1]["base"], outs["base"][0], atol=1e-5)
+    # the same second draw with and without the prompt: the prompt is all that differs
+    assert not np.allclose(outs["ind0"][1]["prompted"], outs["ind"][1]["prompted"], atol=1e-4)
+    assert not np.allclose(outs["ind0"][1]["prompted"], outs["base"][0], atol=1e-4)

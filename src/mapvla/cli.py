@@ -258,7 +258,7 @@ def cmd_diagnose(a: argparse.Namespace) -> None:
         if a.chunk_choice:
             from mapvla.experiments.chunk_choice import chunk_choice_markdown, chunk_choice_on_demos
 
-            cc = chunk_choice_on_demos(policy, lib, eps, replan=a.replan, noise=a.noise)
+            cc = chunk_choice_on_demos(policy, lib, eps, replan=a.replan, noise=a.noise, prompts=a.prompts)
             cc = dict(cc, dataset=str(a.data), library=str(a.library), policy=str(a.policy))
             out["chunk_choice"] = cc
             print(chunk_choice_markdown(cc), file=sys.stderr)
@@ -572,6 +572,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("shared", "independent"),
         default="shared",
         help="--chunk-choice: one noise draw for the base and prompted passes (the default) or one each",
+    )
+    s.add_argument(
+        "--prompts",
+        choices=("library", "random", "zero"),
+        default="library",
+        help="--chunk-choice: the library's prompts (the default) or a control (random: same-norm random ones; "
+        "zero: none, so that only the choice between two samples is left)",
     )
     s.set_defaults(func=cmd_diagnose)
     return p

@@ -57,7 +57,14 @@ def _check_heldout(library, episodes) -> None:
 
 
 def replay_choices(
-    policy, library, episodes: Sequence, *, replan: int = 5, temperature: float = 1.0, noise: str = "shared"
+    policy,
+    library,
+    episodes: Sequence,
+    *,
+    replan: int = 5,
+    temperature: float = 1.0,
+    noise: str = "shared",
+    prompts: str = "library",
 ) -> dict:
     """Replay ``episodes`` (with images, not in ``library``) open loop; per-query arrays (see module doc).
 
@@ -80,7 +87,9 @@ def replay_choices(
                 f"episode {ep.episode_index}: no {missing} images (the policy reads {policy.config.cameras})"
             )
     _check_heldout(library, episodes)
-    agent = MemoryAugmentedPolicy(policy, library, AugmentConfig(mode="mapvla", temperature=temperature, noise=noise))
+    agent = MemoryAugmentedPolicy(
+        policy, library, AugmentConfig(mode="mapvla", temperature=temperature, noise=noise, prompts=prompts)
+    )
     h = policy.action_horizon
     cols: dict[str, list] = {k: [] for k in ("episode", "task", "frame", "stage", "distance", "alpha")}
     cols.update({f"e_{s}": [] for s in SOURCES})
@@ -293,12 +302,20 @@ def summarize_choices(arrays: dict, *, resamples: int = 2000, seed: int = 0, bin
 
 
 def chunk_choice_on_demos(
-    policy, library, episodes: Sequence, *, replan: int = 5, noise: str = "shared", resamples: int = 2000
+    policy,
+    library,
+    episodes: Sequence,
+    *,
+    replan: int = 5,
+    noise: str = "shared",
+    prompts: str = "library",
+    resamples: int = 2000,
 ) -> dict:
     """:func:`replay_choices` then :func:`summarize_choices`, with the replay's settings (JSON-able)."""
-    arrays = replay_choices(policy, library, episodes, replan=replan, noise=noise)
+    arrays = replay_choices(policy, library, episodes, replan=replan, noise=noise, prompts=prompts)
     summary = summarize_choices(arrays, resamples=resamples)
-    return {"replan": int(replan), "horizon": int(policy.action_horizon), "noise": noise, **summary}
+    settings = {"replan": int(replan), "horizon": int(policy.action_horizon), "noise": noise, "prompts": prompts}
+    return {**settings, **summary}
 
 
 def _pct(x) -> str:
@@ -309,6 +326,8 @@ def chunk_choice_markdown(d: dict) -> str:
     """The summary as markdown: the error table and the choice table."""
     c = d["choice"]
     noise = "one noise draw for both passes" if d.get("noise", "shared") == "shared" else "a noise draw per pass"
+    if d.get("prompts", "library") != "library":
+        noise += f", prompts: {d['prompts']} (a control)"
     lines = [
         f"Open-loop replay of {len(d['episodes'])} held-out demonstrations, {d['queries']} queries (every "
         f"{d['replan']} frames, chunks of {d['horizon']}, {noise}); squared error to the demonstrator's next actions, "

@@ -34,8 +34,9 @@ NORMALIZE = ("none", "action_std")
 # where the prompts come from: "library" (the tuned ones: the method) or "random" (a control: every prompt
 # replaced by a random direction with the same norm per token, fixed per (granularity, task, stage); zero
 # prompts stay zero). The control keeps the size of the perturbation and the ensemble's reference-guided
-# choice between two chunks, and takes away what the tuning learned
-PROMPTS = ("library", "random")
+# choice between two chunks, and takes away what the tuning learned. "zero" (a control: no prompt at all)
+# leaves, with independent noise, the reference-guided choice between two samples of the base policy
+PROMPTS = ("library", "random", "zero")
 # the noise of mapvla mode's two passes: "shared" (one draw for both, the same as the base mode's: the blend then
 # compares the prompts, not two random draws) or "independent" (the prompted pass gets its own draw, from a
 # second generator, so the base pass keeps the base mode's noise: the blend then also chooses between samples)
@@ -112,6 +113,8 @@ class MemoryAugmentedPolicy:
     def _prompt(self, granularity: str, stage: int) -> torch.Tensor:
         """The prompt of the current task at ``stage`` (the library's, or its random control)."""
         v = self.library.prompt(granularity, self.library.tasks[self.task_pos].key, stage)
+        if self.config.prompts == "zero":
+            return torch.zeros_like(v)
         if self.config.prompts == "random":
             # one fixed direction per (granularity, task, stage): the same control prompt in every episode
             pos = 0 if granularity == "universal" else self.task_pos
