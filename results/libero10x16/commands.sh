@@ -174,3 +174,10 @@ mapvla report --main results/libero10x16/eval --perturbations results/libero10x1
   --chunk-choice results/libero10x16/chunk_choice.json results/libero10x16/lr3e-4/chunk_choice.json \
   --out results/report
 cp results/report/experiment.json results/experiment.json
+# the same replay with a noise draw per pass, and its no-prompt control (lr 3e-4 library; 2.3 min each)
+mapvla diagnose --library artifacts/memory-libero10x16-lr3e-4 --policy artifacts/pi0tiny-libero10x16/checkpoint \
+  --data runs/data/libero10 --episodes $H --chunk-choice --noise independent \
+  --out results/libero10x16/lr3e-4/noise/chunk_choice_independent.json
+mapvla diagnose --library artifacts/memory-libero10x16-lr3e-4 --policy artifacts/pi0tiny-libero10x16/checkpoint \
+  --data runs/data/libero10 --episodes $H --chunk-choice --noise independent --prompts zero \
+  --out results/libero10x16/lr3e-4/noise/chunk_choice_independent_zero_prompts.json
