@@ -24,7 +24,9 @@ def summarize(library: Path, resamples: int = 5000, seed: int = 0) -> list[str]:
     for g, r in rep["granularities"].items():
         ev = log.get(g, {}).get("eval_log", [])
         steps = " ".join(f"{e['step']}:{100 * (e['loss'] / e['base_loss'] - 1):+.2f}%" for e in ev)
-        pr = r["prompts"]
+        # a prompt whose stage no held-out frame reaches (after alignment) has no held-out loss: left out, counted
+        pr = [p for p in r["prompts"] if p.get("base_loss") is not None and p.get("prompted_loss") is not None]
+        unmeasured = len(r["prompts"]) - len(pr)
         w = np.array([p.get("eval_frames", 1) for p in pr], float)
         base = np.array([p["base_loss"] for p in pr])
         tuned = np.array([p["prompted_loss"] for p in pr])
@@ -35,7 +37,8 @@ def summarize(library: Path, resamples: int = 5000, seed: int = 0) -> list[str]:
         out += [
             f"{g}: held-out vs base by step {steps or '(no evaluation log)'}",
             f"  kept prompts {100 * r['mean']['rel_change']:+.2f}% [{100 * lo:+.2f}, {100 * hi:+.2f}] "
-            f"(bootstrap over {len(pr)} prompts), below the base {int((tuned < base).sum())}/{len(pr)}; "
+            f"(bootstrap over {len(pr)} prompts), below the base {int((tuned < base).sum())}/{len(pr)}"
+            f"{f' ({unmeasured} without held-out frames)' if unmeasured else ''}; "
             f"prompt / base token norm: image {n['image']['ratio']:.4f}, language {n['language']['ratio']:.4f}",
         ]
     return out

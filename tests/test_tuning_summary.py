@@ -21,6 +21,8 @@ def test_summary_reports_the_weighted_change_its_interval_and_the_log(tmp_path, 
     prompts = [  # two frames at -10%, one at +10%: weighted -10/3 %
         {"base_loss": 1.0, "prompted_loss": 0.9, "eval_frames": 2, "rel_change": -0.1},
         {"base_loss": 1.0, "prompted_loss": 1.1, "eval_frames": 1, "rel_change": 0.1},
+        # a stage no held-out frame reaches: no held-out loss, left out of the figures and counted
+        {"base_loss": None, "prompted_loss": None, "eval_frames": 0, "rel_change": None},
     ]
     rep = {
         "eval_on": "heldout",
@@ -35,7 +37,7 @@ def test_summary_reports_the_weighted_change_its_interval_and_the_log(tmp_path, 
     mod = _script()
     lines = mod.summarize(tmp_path)
     assert "0:+0.00% 10:-5.00%" in lines[1]
-    assert "-3.33% [-10.00, +10.00]" in lines[2] and "below the base 1/2" in lines[2]
+    assert "-3.33% [-10.00, +10.00]" in lines[2] and "below the base 1/2 (1 without held-out frames)" in lines[2]
     assert mod.main([str(tmp_path / "missing")]) == 2
     assert "tuning_report.json is missing" in capsys.readouterr().out
 
