@@ -119,6 +119,12 @@ def main(argv: list[str] | None = None) -> int:
         for side, m in (("manifest", want), ("folder", got)):
             c = m.get("collection", {})
             print(f"{side}: collected on {c.get('machine', 'unrecorded')}; software {c.get('software', 'unrecorded')}")
+        if not any(d.startswith("episode ") for d in diffs):
+            # what a policy or a memory is built from is the same; what differs is how it is stored
+            print(
+                "every episode's arrays (states, actions, stages), length and seed match the manifest; only file "
+                "bytes differ (video encoding, statistics, provenance)"
+            )
     print(f"{a.dataset}: {'identical to' if not diffs else f'{len(diffs)} differences from'} {a.manifest}")
     return 1 if diffs else 0
 

@@ -37,3 +37,12 @@ def test_manifest_verifies_a_copy_and_locates_a_change(tmp_path, capsys):
     assert str(f.relative_to(data)) in out
     # where each side was collected, to tell a CPU or software drift from a changed collection
     assert "manifest: collected on " in out and "folder: collected on " in out and "software unrecorded" in out
+    # a changed file that holds no episode array: the episodes still match, and the verdict says so
+    info = data / "meta" / "info.json"
+    f.write_bytes(bytes(b[: len(b) // 2] + bytes([b[len(b) // 2] ^ 0xFF]) + b[len(b) // 2 + 1 :]))  # undo
+    capsys.readouterr()
+    assert mod.main([str(data), str(man), "--verify"]) == 0
+    info.write_text(info.read_text() + "\n")
+    assert mod.main([str(data), str(man), "--verify"]) == 1
+    out = capsys.readouterr().out
+    assert "file meta/info.json: differs" in out and "every episode's arrays" in out

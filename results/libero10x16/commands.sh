@@ -181,3 +181,20 @@ mapvla diagnose --library artifacts/memory-libero10x16-lr3e-4 --policy artifacts
 mapvla diagnose --library artifacts/memory-libero10x16-lr3e-4 --policy artifacts/pi0tiny-libero10x16/checkpoint \
   --data runs/data/libero10 --episodes $H --chunk-choice --noise independent --prompts zero \
   --out results/libero10x16/lr3e-4/noise/chunk_choice_independent_zero_prompts.json
+# 2026-12-24, few-shot (the issue's 10 demos per task): the dataset rebuilt by its command (67 min, 2 workers;
+# every episode's arrays match artifacts/data/libero10-16-epyc.manifest.json, the video and metadata bytes do
+# not: 9 files differ, the encoder's and the provenance's), then base and memory trained from the first 10
+# training demos of each task (36.8 + 12 min) and evaluated in blocks of init states (a block leaves whole pairs)
+export OMP_NUM_THREADS=1 MUJOCO_GL=egl
+mapvla collect --tasks 0 1 2 3 4 5 6 7 8 9 --demos-per-task 16 --workers 2 --out runs/data/libero10 --no-progress
+python scripts/dataset_manifest.py runs/data/libero10 artifacts/data/libero10-16-epyc.manifest.json --verify
+FEWSHOT="--preset default --run.workdir runs/fewshot --run.data runs/data/libero10 --run.demos_per_task 16
+  --run.holdout_per_task 2 --run.policy_checkpoint artifacts/pi0tiny-libero10x16/checkpoint
+  --run.library artifacts/memory-libero10x16-lr3e-4 --run.experiments fewshot --run.fewshot 10
+  --run.train.steps 6000 --run.train.warmup_steps 300 --run.train.eval_every 1000 --run.memory.tune.steps 500
+  --run.memory.tune.lr 3e-4 --run.memory.tune.eval_every 100 --run.fewshot_protocol.seeds 7 --run.workers 2"
+mapvla run $FEWSHOT --run.fewshot_protocol.first_trial 0 --run.fewshot_protocol.trials 10    # init 0-9
+# copies: runs/fewshot/fewshot/10/policy/checkpoint_best -> artifacts/pi0tiny-libero10x16-10shot/checkpoint,
+# runs/fewshot/fewshot/10/memory -> artifacts/memory-libero10x16-10shot, runs/fewshot/eval/fewshot -> results/libero10x16/fewshot/eval
+# next block (the same command, resumed: training and tuning are found done):
+#   mapvla run $FEWSHOT --run.fewshot_protocol.first_trial 10 --run.fewshot_protocol.trials 10
