@@ -198,3 +198,11 @@ mapvla run $FEWSHOT --run.fewshot_protocol.first_trial 0 --run.fewshot_protocol.
 # runs/fewshot/fewshot/10/memory -> artifacts/memory-libero10x16-10shot, runs/fewshot/eval/fewshot -> results/libero10x16/fewshot/eval
 # next block (the same command, resumed: training and tuning are found done):
 #   mapvla run $FEWSHOT --run.fewshot_protocol.first_trial 10 --run.fewshot_protocol.trials 10
+# the recorded report with the few-shot section (init 0-9) beside the rest
+mapvla report --main results/libero10x16/eval --perturbations results/libero10x16/lr3e-4/perturbations \
+  --fewshot results/libero10x16/fewshot/eval \
+  --ablation-blocks results/libero10x16/lr3e-4/eval results/libero10x16/lr3e-4/eval-b \
+  --library artifacts/memory-libero10x16 --prompt-losses results/libero10x16/prompt_losses_fresh.json \
+  --chunk-choice results/libero10x16/chunk_choice.json results/libero10x16/lr3e-4/chunk_choice.json \
+  --out results/report
+cp results/report/experiment.json results/experiment.json
