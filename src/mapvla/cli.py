@@ -462,7 +462,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["base", "universal", "task", "stage", "mapvla"],
     )
     s.add_argument("--perturbations", nargs="+", default=["none"])
-    from mapvla.online.augmented import NORMALIZE, PROMPTS
+    from mapvla.online.augmented import NOISE, NORMALIZE, PROMPTS
 
     s.add_argument("--temperature", type=float, default=1.0, help="ensembling temperature (mapvla; paper: 1)")
     s.add_argument(
@@ -476,7 +476,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--noise",
         default="shared",
-        choices=("shared", "independent"),
+        choices=NOISE,
         help="mapvla's two passes: one noise draw for both (the default: the blend compares the prompts) or one "
         "each (the blend also chooses between two samples); independent makes the variant mapvla+independent",
     )
@@ -569,13 +569,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--replan", type=int, default=5, help="--chunk-choice: frames between queries (as evaluated)")
     s.add_argument(
         "--noise",
-        choices=("shared", "independent"),
+        choices=NOISE,
         default="shared",
         help="--chunk-choice: one noise draw for the base and prompted passes (the default) or one each",
     )
     s.add_argument(
         "--prompts",
-        choices=("library", "random", "zero"),
+        choices=PROMPTS,
         default="library",
         help="--chunk-choice: the library's prompts (the default) or a control (random: same-norm random ones; "
         "zero: none, so that only the choice between two samples is left)",

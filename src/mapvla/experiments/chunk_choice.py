@@ -22,7 +22,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from mapvla.online.ensemble import chunk_sq_distance
 from mapvla.shared.errors import InputError
+
+
+def _sq_dist(a, b) -> float:
+    return float(chunk_sq_distance(a, b))
+
 
 #: the chunk sources scored against the demonstrator's actions, in table order
 SOURCES = ("base", "prompted", "blend", "oracle", "reference", "consensus")
@@ -116,14 +122,14 @@ def replay_choices(
             ch = agent.last_chunks
             base, prompted, ref = (np.asarray(ch[k], dtype=np.float64) for k in ("base", "prompted", "reference"))
             err = {
-                "base": _sq(base, truth),
-                "prompted": _sq(prompted, truth),
-                "blend": _sq(out, truth),
-                "reference": _sq(ref, truth),
+                "base": _sq_dist(base, truth),
+                "prompted": _sq_dist(prompted, truth),
+                "blend": _sq_dist(out, truth),
+                "reference": _sq_dist(ref, truth),
             }
             err["oracle"] = min(err["base"], err["prompted"])
             cons = _consensus(per_demo, library, task_pos, agent, h)
-            err["consensus"] = _sq(cons, truth)
+            err["consensus"] = _sq_dist(cons, truth)
             for s in SOURCES:
                 cols[f"e_{s}"].append(err[s])
             info = agent.last_info
@@ -133,14 +139,14 @@ def replay_choices(
             cols["stage"].append(int(info["stage"]))
             cols["distance"].append(float(info["distance"]))
             cols["alpha"].append(float(info["alpha"]))
-            cols["d_mem"].append(_sq(prompted, ref))
-            cols["d_base"].append(_sq(base, ref))
+            cols["d_mem"].append(_sq_dist(prompted, ref))
+            cols["d_base"].append(_sq_dist(base, ref))
             # the same distances without the gripper column, whose +-1 commands dominate a squared distance
-            cols["d_mem_arm"].append(_sq(prompted[:, :-1], ref[:, :-1]))
-            cols["d_base_arm"].append(_sq(base[:, :-1], ref[:, :-1]))
-            cols["d_mem_cons"].append(_sq(prompted, cons))
-            cols["d_base_cons"].append(_sq(base, cons))
-            cols["d_chunks"].append(_sq(prompted, base))
+            cols["d_mem_arm"].append(_sq_dist(prompted[:, :-1], ref[:, :-1]))
+            cols["d_base_arm"].append(_sq_dist(base[:, :-1], ref[:, :-1]))
+            cols["d_mem_cons"].append(_sq_dist(prompted, cons))
+            cols["d_base_cons"].append(_sq_dist(base, cons))
+            cols["d_chunks"].append(_sq_dist(prompted, base))
     arrays = {k: np.asarray(v) for k, v in cols.items()}
     if len(arrays["frame"]) == 0:
         raise InputError(f"no query of these episodes has {h} actions after it (episodes shorter than the horizon)")
@@ -175,11 +181,6 @@ def _identity(library, ep):
     key = f"{ep.suite}/{ep.task_id}" if ep.suite is not None else None
     keys = [t.key for t in library.tasks]
     return key if key in keys else ep.instruction
-
-
-def _sq(a, b) -> float:
-    d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
-    return float(np.sum(d * d))
 
 
 def _blend_error(alpha, e_prompted, e_base, d_chunks):
