@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mapvla.eval.stats import (
+    cluster_bootstrap,
     compare_pooled,
     compare_variants,
     mcnemar_exact,
@@ -133,6 +134,36 @@ def test_paired_bootstrap_bad_input():
         paired_bootstrap(np.zeros(0))
     with pytest.raises(ValueError, match="strata"):
         paired_bootstrap(np.zeros(3), np.zeros(2))
+
+
+@FAST
+@given(sizes=st.lists(st.integers(1, 4), min_size=1, max_size=3), data=st.data())
+def test_cluster_bootstrap_stays_inside_the_exhaustive_resample_range(sizes, data):
+    # brute force: with g groups every resample is one of g**g picks; the interval lies within their range
+    import itertools
+
+    vals = np.asarray(data.draw(st.lists(st.floats(-5, 5), min_size=sum(sizes), max_size=sum(sizes))))
+    bounds = np.cumsum([0, *sizes])
+    groups = [np.arange(bounds[i], bounds[i + 1]) for i in range(len(sizes))]
+    exhaustive = [
+        vals[np.concatenate([groups[i] for i in pick])].mean()
+        for pick in itertools.product(range(len(groups)), repeat=len(groups))
+    ]
+    lo, hi = cluster_bootstrap(groups, lambda m: vals[m].mean(), 300, np.random.default_rng(0))
+    assert min(exhaustive) - 1e-9 <= lo <= hi <= max(exhaustive) + 1e-9
+
+
+def test_cluster_bootstrap_resamples_whole_groups_and_skips_undefined_statistics():
+    # every group holds one even and one odd index: any resample of whole groups is half even, while a
+    # resample of single indices would not be
+    groups = [np.array([2 * i, 2 * i + 1]) for i in range(20)]
+    lo, hi = cluster_bootstrap(groups, lambda m: np.mean(m % 2 == 0), 200, np.random.default_rng(1))
+    assert lo == hi == 0.5
+    nan_when_first_group_missing = lambda m: 1.0 if 0 in m else float("nan")  # noqa: E731
+    assert cluster_bootstrap(groups, nan_when_first_group_missing, 200, np.random.default_rng(2)) == [1.0, 1.0]
+    assert np.isnan(cluster_bootstrap(groups, lambda m: float("nan"), 10, np.random.default_rng(3))).all()
+    with pytest.raises(ValueError, match="at least one group"):
+        cluster_bootstrap([], np.mean, 10, np.random.default_rng(0))
 
 
 def _rec(variant, task, trial, seed, success, **kw):

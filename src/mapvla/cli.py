@@ -178,7 +178,8 @@ def cmd_evaluate(a: argparse.Namespace) -> None:
     if a.noise != "shared" and "mapvla" not in a.modes:
         raise UserError("--noise concerns the mapvla mode's two passes; --modes has no mapvla")
     if a.server is not None and a.prompts != ["library"]:
-        raise UserError("--prompts random is evaluated in process, not through --server")
+        other = " ".join(x for x in a.prompts if x != "library")
+        raise UserError(f"--prompts {other} is evaluated in process, not through --server")
     variants = _evaluate_variants(a)
     device = resolve_device(a.device)
     eps = evaluate(

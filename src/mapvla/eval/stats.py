@@ -10,6 +10,8 @@ so the comparison of two variants is a comparison of matched episodes. Three too
 - :func:`mcnemar_exact` — the exact two-sided McNemar test on the discordant pairs (base fails and the
   variant succeeds, or the reverse): under "no difference" each discordant pair goes either way with
   probability 1/2;
+- :func:`cluster_bootstrap` — a percentile interval of any statistic of grouped observations (queries or
+  frames of one episode are not independent), resampling whole groups;
 - :func:`pairs_for_power` — how many pairs a paired design needs to see a given difference, at a given
   share of discordant pairs (the planning side of the two above).
 
@@ -29,6 +31,7 @@ import numpy as np
 __all__ = [
     "wilson",
     "paired_bootstrap",
+    "cluster_bootstrap",
     "mcnemar_exact",
     "pairs_for_power",
     "PairedComparison",
@@ -38,6 +41,28 @@ __all__ = [
     "paired_outcomes",
     "pair_key",
 ]
+
+
+def cluster_bootstrap(
+    groups: list[np.ndarray], stat, resamples: int, rng: np.random.Generator, confidence: float = 0.95
+) -> list[float]:
+    """Percentile interval of ``stat(indices)`` over resampled ``groups`` (arrays of observation indices, one
+    per cluster, e.g. the frames of one episode), drawn with replacement from ``rng``. Resamples where the
+    statistic is undefined (nan: e.g. no observation of the kind it counts) are left out; all of them: nan."""
+    if not groups:
+        raise ValueError("cluster_bootstrap: need at least one group")
+    _z(confidence)  # validates it
+    vals = []
+    for _ in range(resamples):
+        pick = rng.integers(0, len(groups), len(groups))
+        vals.append(stat(np.concatenate([groups[i] for i in pick])))
+    vals = np.asarray(vals, dtype=np.float64)
+    vals = vals[np.isfinite(vals)]
+    if len(vals) == 0:
+        return [float("nan"), float("nan")]
+    tail = 50 * (1 - confidence)
+    lo, hi = np.percentile(vals, [tail, 100 - tail])
+    return [float(lo), float(hi)]
 
 
 def wilson(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:

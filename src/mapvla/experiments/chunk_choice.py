@@ -22,6 +22,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from mapvla.eval.stats import cluster_bootstrap
 from mapvla.online.ensemble import chunk_sq_distance
 from mapvla.shared.errors import InputError
 
@@ -203,21 +204,6 @@ def derived_errors(arrays: dict) -> dict[str, np.ndarray]:
     }
 
 
-def _bootstrap(groups: list[np.ndarray], stat, resamples: int, rng) -> list[float]:
-    """95% percentile interval of ``stat(indices)`` over resampled groups (episodes); resamples where the
-    statistic is undefined (nan: e.g. no query with an oracle choice) are left out, all of them: [nan, nan]."""
-    vals = []
-    for _ in range(resamples):
-        pick = rng.integers(0, len(groups), len(groups))
-        vals.append(stat(np.concatenate([groups[i] for i in pick])))
-    vals = np.asarray(vals, dtype=np.float64)
-    vals = vals[np.isfinite(vals)]
-    if len(vals) == 0:
-        return [float("nan"), float("nan")]
-    lo, hi = np.percentile(vals, [2.5, 97.5])
-    return [float(lo), float(hi)]
-
-
 def summarize_choices(arrays: dict, *, resamples: int = 2000, seed: int = 0, bins: int = 5) -> dict:
     """Errors relative to the base, the choice's agreement with the oracle, both by retrieval distance
     (``bins`` quantile bins) and per task (JSON-able). Agreement counts the queries whose two chunks differ in
@@ -251,7 +237,7 @@ def summarize_choices(arrays: dict, *, resamples: int = 2000, seed: int = 0, bin
             s: {
                 "mean": float(e[s].mean()),
                 "rel_to_base": rel(s)(all_idx),
-                "ci95": _bootstrap(groups, rel(s), resamples, rng) if s != "base" else [0.0, 0.0],
+                "ci95": cluster_bootstrap(groups, rel(s), resamples, rng) if s != "base" else [0.0, 0.0],
             }
             for s in SOURCES + DERIVED
         },
@@ -260,11 +246,11 @@ def summarize_choices(arrays: dict, *, resamples: int = 2000, seed: int = 0, bin
             "leans_prompted": float(lean.mean()),
             "mean_alpha": float(arrays["alpha"].mean()),
             "agreement": agree(lean)(all_idx),
-            "agreement_ci95": _bootstrap(groups, agree(lean), resamples, rng),
+            "agreement_ci95": cluster_bootstrap(groups, agree(lean), resamples, rng),
             "agreement_arm_only": agree(lean_arm)(all_idx),
-            "agreement_arm_only_ci95": _bootstrap(groups, agree(lean_arm), resamples, rng),
+            "agreement_arm_only_ci95": cluster_bootstrap(groups, agree(lean_arm), resamples, rng),
             "agreement_consensus": agree(lean_cons)(all_idx),
-            "agreement_consensus_ci95": _bootstrap(groups, agree(lean_cons), resamples, rng),
+            "agreement_consensus_ci95": cluster_bootstrap(groups, agree(lean_cons), resamples, rng),
         },
     }
     edges = np.quantile(arrays["distance"], np.linspace(0, 1, bins + 1))

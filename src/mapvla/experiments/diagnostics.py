@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mapvla.eval.stats import cluster_bootstrap
 from mapvla.offline.agreement import stage_agreement
 from mapvla.offline.library import MemoryLibrary
 from mapvla.online.retrieval import DEFAULT_RETRIEVAL_FEATURES, stage_retrieval_accuracy
@@ -166,16 +167,14 @@ def prompt_losses_on_demos(
         prompted, base = ev.frame_losses(library.prompts[g]), ev.base
         ep = frames.episode[ev.idx]
         members = [np.flatnonzero(ep == e) for e in np.unique(ep)]
-        boot = []
-        for _ in range(resamples):
-            m = np.concatenate([members[i] for i in rng.integers(0, len(members), len(members))])
-            boot.append(prompted[m].mean() / base[m].mean() - 1)
+        ratio = lambda m, p=prompted, b=base: p[m].mean() / b[m].mean() - 1  # noqa: E731
+        ci = cluster_bootstrap(members, ratio, resamples, rng)
         pp, pb, ok = ev.per_prompt(prompted), ev.per_prompt(base), ev.counts() > 0
         rec = {
             "base_loss": float(base.mean()),
             "prompted_loss": float(prompted.mean()),
             "rel_change": float(prompted.mean() / base.mean() - 1),
-            "ci95": [float(x) for x in np.percentile(boot, [2.5, 97.5])],
+            "ci95": ci,
             "eval_frames": int(len(ev.idx)),
             "prompts_evaluated": int(ok.sum()),
             "prompts_below_base": int(np.sum(pp[ok] < pb[ok])),
