@@ -196,9 +196,38 @@ FEWSHOT="--preset default --run.workdir runs/fewshot --run.data runs/data/libero
 mapvla run $FEWSHOT --run.fewshot_protocol.first_trial 0 --run.fewshot_protocol.trials 10    # init 0-9
 # copies: runs/fewshot/fewshot/10/policy/checkpoint_best -> artifacts/pi0tiny-libero10x16-10shot/checkpoint,
 # runs/fewshot/fewshot/10/memory -> artifacts/memory-libero10x16-10shot, runs/fewshot/eval/fewshot -> results/libero10x16/fewshot/eval
-# next block (the same command, resumed: training and tuning are found done):
-#   mapvla run $FEWSHOT --run.fewshot_protocol.first_trial 10 --run.fewshot_protocol.trials 10
+# next block, 2026-12-24 03:38-04:12 UTC, the same host (the same command resumed: training and tuning found done)
+mapvla run $FEWSHOT --run.fewshot_protocol.first_trial 10 --run.fewshot_protocol.trials 10   # init 10-19
 # the recorded report with the few-shot section (init 0-9) beside the rest
+mapvla report --main results/libero10x16/eval --perturbations results/libero10x16/lr3e-4/perturbations \
+  --fewshot results/libero10x16/fewshot/eval \
+  --ablation-blocks results/libero10x16/lr3e-4/eval results/libero10x16/lr3e-4/eval-b \
+  --library artifacts/memory-libero10x16 --prompt-losses results/libero10x16/prompt_losses_fresh.json \
+  --chunk-choice results/libero10x16/chunk_choice.json results/libero10x16/lr3e-4/chunk_choice.json \
+  --out results/report
+cp results/report/experiment.json results/experiment.json
+# 2026-12-24, the top rung closed loop: independent noise and its controls, init 10-19, into the eval-b folder
+# on the host that ran its base, prompts and MAP-VLA (family-26 EPYC; committed as results/libero10x16/lr3e-4/eval-b/)
+L10="--policy artifacts/pi0tiny-libero10x16/checkpoint --library artifacts/memory-libero10x16-lr3e-4
+  --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.first_trial 10 --protocol.trials 10 --protocol.seeds 7
+  --workers 2 --out runs/l10/eval/lr3e4-b"
+mapvla evaluate $L10 --modes mapvla --prompts library zero --noise independent     # 33 min, two variants
+mapvla evaluate $L10 --modes mapvla --prompts zero --noise independent --temperature 1e9 --tag T1e9   # 17 min
+mapvla evaluate $L10 --modes stage --prompts random                                # 17 min
+mapvla evaluate $L10 --modes mapvla --noise independent --temperature 1e9 --tag T1e9   # 17 min
+python scripts/pool_blocks.py results/libero10x16/lr3e-4/eval-b --pairs base:stage base:mapvla stage:mapvla \
+  base:mapvla+independent stage:mapvla+independent mapvla:mapvla+independent base:mapvla+zero+independent \
+  stage:mapvla+zero+independent mapvla+zero+independent:mapvla+independent \
+  --markdown results/libero10x16/lr3e-4/independent_noise.md --json results/libero10x16/lr3e-4/independent_noise.json
+python scripts/pool_blocks.py results/libero10x16/lr3e-4/eval-b --pairs base:mapvla+zero+independent+T1e9 \
+  mapvla+zero+independent+T1e9:mapvla+zero+independent mapvla+zero+independent+T1e9:mapvla+independent \
+  mapvla+zero+independent+T1e9:stage mapvla+zero+independent+T1e9:mapvla base:stage+random stage+random:stage \
+  base:mapvla+independent+T1e9 mapvla+zero+independent+T1e9:mapvla+independent+T1e9 \
+  mapvla+independent+T1e9:mapvla+independent \
+  --markdown results/libero10x16/lr3e-4/controls.md --json results/libero10x16/lr3e-4/controls.json
+mapvla report --main results/libero10x16/lr3e-4/eval-b --library artifacts/memory-libero10x16-lr3e-4 \
+  --prompt-losses results/libero10x16/lr3e-4/prompt_losses_fresh.json --out results/libero10x16/lr3e-4/report-b
+# the recorded report, few-shot now on init 0-19
 mapvla report --main results/libero10x16/eval --perturbations results/libero10x16/lr3e-4/perturbations \
   --fewshot results/libero10x16/fewshot/eval \
   --ablation-blocks results/libero10x16/lr3e-4/eval results/libero10x16/lr3e-4/eval-b \
