@@ -215,12 +215,15 @@ mapvla evaluate $L10 --modes mapvla --prompts library zero --noise independent  
 mapvla evaluate $L10 --modes mapvla --prompts zero --noise independent --temperature 1e9 --tag T1e9   # 17 min
 mapvla evaluate $L10 --modes stage --prompts random                                # 17 min
 mapvla evaluate $L10 --modes mapvla --noise independent --temperature 1e9 --tag T1e9   # 17 min
+# the two-sample average on init 0-9 as well (pairs with this folder's base 0-9; 21 min)
+mapvla evaluate $L10 --modes mapvla --prompts zero --noise independent --temperature 1e9 --tag T1e9 \
+  --protocol.first_trial 0
 python scripts/pool_blocks.py results/libero10x16/lr3e-4/eval-b --pairs base:stage base:mapvla stage:mapvla \
   base:mapvla+independent stage:mapvla+independent mapvla:mapvla+independent base:mapvla+zero+independent \
   stage:mapvla+zero+independent mapvla+zero+independent:mapvla+independent \
   --markdown results/libero10x16/lr3e-4/independent_noise.md --json results/libero10x16/lr3e-4/independent_noise.json
 python scripts/pool_blocks.py results/libero10x16/lr3e-4/eval-b --pairs base:mapvla+zero+independent+T1e9 \
-  mapvla+zero+independent+T1e9:mapvla+zero+independent mapvla+zero+independent+T1e9:mapvla+independent \
+  universal:mapvla+zero+independent+T1e9 mapvla+zero+independent+T1e9:mapvla+zero+independent mapvla+zero+independent+T1e9:mapvla+independent \
   mapvla+zero+independent+T1e9:stage mapvla+zero+independent+T1e9:mapvla base:stage+random stage+random:stage \
   base:mapvla+independent+T1e9 mapvla+zero+independent+T1e9:mapvla+independent+T1e9 \
   mapvla+independent+T1e9:mapvla+independent \
