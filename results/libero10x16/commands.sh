@@ -218,6 +218,7 @@ mapvla evaluate $L10 --modes mapvla --noise independent --temperature 1e9 --tag 
 # the two-sample average on init 0-9 as well (pairs with this folder's base 0-9; 21 min)
 mapvla evaluate $L10 --modes mapvla --prompts zero --noise independent --temperature 1e9 --tag T1e9 \
   --protocol.first_trial 0
+mapvla evaluate $L10 --modes mapvla --noise independent --temperature 1e9 --tag T1e9 --protocol.first_trial 0  # 16 min
 python scripts/pool_blocks.py results/libero10x16/lr3e-4/eval-b --pairs base:stage base:mapvla stage:mapvla \
   base:mapvla+independent stage:mapvla+independent mapvla:mapvla+independent base:mapvla+zero+independent \
   stage:mapvla+zero+independent mapvla+zero+independent:mapvla+independent \
