@@ -198,14 +198,7 @@ mapvla run $FEWSHOT --run.fewshot_protocol.first_trial 0 --run.fewshot_protocol.
 # runs/fewshot/fewshot/10/memory -> artifacts/memory-libero10x16-10shot, runs/fewshot/eval/fewshot -> results/libero10x16/fewshot/eval
 # next block, 2026-12-24 03:38-04:12 UTC, the same host (the same command resumed: training and tuning found done)
 mapvla run $FEWSHOT --run.fewshot_protocol.first_trial 10 --run.fewshot_protocol.trials 10   # init 10-19
-# the recorded report with the few-shot section (init 0-9) beside the rest
-mapvla report --main results/libero10x16/eval --perturbations results/libero10x16/lr3e-4/perturbations \
-  --fewshot results/libero10x16/fewshot/eval \
-  --ablation-blocks results/libero10x16/lr3e-4/eval results/libero10x16/lr3e-4/eval-b \
-  --library artifacts/memory-libero10x16 --prompt-losses results/libero10x16/prompt_losses_fresh.json \
-  --chunk-choice results/libero10x16/chunk_choice.json results/libero10x16/lr3e-4/chunk_choice.json \
-  --out results/report
-cp results/report/experiment.json results/experiment.json
+# (the recorded report is regenerated after each block: its command, the same each time, is at the end)
 # 2026-12-24, the top rung closed loop: independent noise and its controls, init 10-19, into the eval-b folder
 # on the host that ran its base, prompts and MAP-VLA (family-26 EPYC; committed as results/libero10x16/lr3e-4/eval-b/)
 L10="--policy artifacts/pi0tiny-libero10x16/checkpoint --library artifacts/memory-libero10x16-lr3e-4
@@ -215,7 +208,8 @@ mapvla evaluate $L10 --modes mapvla --prompts library zero --noise independent  
 mapvla evaluate $L10 --modes mapvla --prompts zero --noise independent --temperature 1e9 --tag T1e9   # 17 min
 mapvla evaluate $L10 --modes stage --prompts random                                # 17 min
 mapvla evaluate $L10 --modes mapvla --noise independent --temperature 1e9 --tag T1e9   # 17 min
-# the two-sample average on init 0-9 as well (pairs with this folder's base 0-9; 21 min)
+# the two-sample average on init 0-9 as well (pairs with this folder's base 0-9; 21 min; the second
+# --protocol.first_trial, after $L10's, is the one argparse keeps)
 mapvla evaluate $L10 --modes mapvla --prompts zero --noise independent --temperature 1e9 --tag T1e9 \
   --protocol.first_trial 0
 mapvla evaluate $L10 --modes mapvla --noise independent --temperature 1e9 --tag T1e9 --protocol.first_trial 0  # 16 min
@@ -231,7 +225,8 @@ python scripts/pool_blocks.py results/libero10x16/lr3e-4/eval-b --pairs base:map
   --markdown results/libero10x16/lr3e-4/controls.md --json results/libero10x16/lr3e-4/controls.json
 mapvla report --main results/libero10x16/lr3e-4/eval-b --library artifacts/memory-libero10x16-lr3e-4 \
   --prompt-losses results/libero10x16/lr3e-4/prompt_losses_fresh.json --out results/libero10x16/lr3e-4/report-b
-# the recorded report, few-shot now on init 0-19
+# the recorded report (few-shot section, init 0-9, after the first block; re-run after each later one, last
+# at 05:31 UTC with few-shot on init 0-19)
 mapvla report --main results/libero10x16/eval --perturbations results/libero10x16/lr3e-4/perturbations \
   --fewshot results/libero10x16/fewshot/eval \
   --ablation-blocks results/libero10x16/lr3e-4/eval results/libero10x16/lr3e-4/eval-b \
