@@ -261,3 +261,36 @@ def test_zero_prompts_control_is_the_base_policy_in_every_pass(setup):
     # the same second draw with and without the prompt: the prompt is all that differs
     assert not np.allclose(outs["ind0"][1]["prompted"], outs["ind"][1]["prompted"], atol=1e-4)
     assert not np.allclose(outs["ind0"][1]["prompted"], outs["base"][0], atol=1e-4)
+
+
+def test_noise_scale_multiplies_every_pass_initial_noise(setup):
+    """noise_scale s: the chunk is the policy sampled from s times the unscaled draw (the draws are unchanged, so
+    a scaled arm stays paired); s = 0 makes every pass independent of the episode seed; a bad s is refused."""
+    policy, lib, eps = setup
+    ep = eps[1]
+    key = lib.tasks[lib.task_position(ep.instruction)].key
+    obs = obs_of(ep, 4)
+
+    def act(cfg, seed):
+        agent = MemoryAugmentedPolicy(policy, lib, cfg)
+        agent.reset(key, seed=seed)
+        return agent.act(obs), dict(agent.last_chunks)
+
+    inp = policy.prepare([obs])
+    draw = torch.randn((1, policy.action_horizon, policy.action_dim), generator=torch.Generator().manual_seed(3))
+    want = policy.sample_actions(policy.embed_prefix(inp), inp, 0.5 * draw)[0].cpu().numpy()
+    np.testing.assert_allclose(act(AugmentConfig(mode="base", noise_scale=0.5), 3)[0], want, atol=1e-5)
+    assert not np.allclose(act(AugmentConfig(mode="base"), 3)[0], want, atol=1e-4)
+    for cfg in (
+        AugmentConfig(mode="stage", noise_scale=0.0),
+        AugmentConfig(mode="mapvla", noise="independent", noise_scale=0.0),
+    ):
+        a, b = act(cfg, 1), act(cfg, 2)
+        np.testing.assert_allclose(a[0], b[0], atol=1e-6)
+    # independent noise at s = 0: the two passes differ only by the prompt, as shared noise at s = 0
+    ind = act(AugmentConfig(mode="mapvla", noise="independent", noise_scale=0.0), 4)[1]
+    sh = act(AugmentConfig(mode="mapvla", noise_scale=0.0), 4)[1]
+    np.testing.assert_allclose(ind["prompted"], sh["prompted"], atol=1e-6)
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="noise_scale must be finite and >= 0"):
+            AugmentConfig(noise_scale=bad)

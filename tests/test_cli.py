@@ -225,3 +225,24 @@ def test_a_tagged_library_is_its_own_variant_beside_mapvla(tmp_path):
     tagged = _evaluate_variants(evaluate_args(*argv))
     assert [v.name for v in tagged] == ["mapvla+x"] and tagged[0].library == lib16
     check_evaluation(tagged, proto, tmp_path, init_states=n_init)
+
+
+def test_a_noise_scale_names_every_variant_the_base_included(capsys):
+    a = evaluate_args(
+        "--policy", POLICY, "--library", LIBRARY, "--modes", "base", "stage", "mapvla", "--noise-scale", "0.5",
+        "--tag", "T1", "--perturbations", "none", "smudge",
+    )  # fmt: skip
+    vs = {v.name: v for v in _evaluate_variants(a)}
+    assert list(vs) == [
+        "base+ns0.5", "stage+T1+ns0.5", "mapvla+T1+ns0.5", "base+ns0.5@smudge", "stage+T1+ns0.5@smudge",
+        "mapvla+T1+ns0.5@smudge",
+    ]  # fmt: skip
+    assert {v.noise_scale for v in vs.values()} == {0.5}
+    assert [v.name for v in _evaluate_variants(evaluate_args("--policy", POLICY, "--modes", "base"))] == ["base"]
+    a = evaluate_args("--policy", POLICY, "--modes", "base", "--noise-scale", "-1")
+    with pytest.raises(UserError, match="--noise-scale -1: must be a finite number >= 0"):
+        _evaluate_variants(a)
+    argv = ["evaluate", "--server", "ws://localhost:1", "--modes", "base", "--noise-scale", "0", "--out", "x"]
+    with pytest.raises(SystemExit):
+        main(argv)
+    assert "--noise-scale is evaluated in process" in capsys.readouterr().err

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -129,12 +130,17 @@ def _evaluate_variants(a: argparse.Namespace) -> list:
     tag = _check_tag(a)
 
     noise = getattr(a, "noise", "shared")
+    scale = float(getattr(a, "noise_scale", 1.0))
+    if not (math.isfinite(scale) and scale >= 0):
+        raise UserError(f"--noise-scale {scale:g}: must be a finite number >= 0 (1: the policy's own sampler)")
 
     def name(mode: str, norm: str, pert: str, prompts: str = "library") -> str:
         n = mode if norm == "none" else f"{mode}+{norm}"
         n = n if prompts == "library" else f"{n}+{prompts}"
         n = n if noise == "shared" or mode != "mapvla" else f"{n}+{noise}"
         n = n if tag is None or mode == "base" else f"{n}+{tag}"
+        # a scaled sampler changes every mode, the base included: each is its own paired variant (base+ns0.5)
+        n = n if scale == 1.0 else f"{n}+ns{scale:g}"
         return n if pert == "none" else f"{n}@{pert}"
 
     if a.server is not None:  # the server holds the policy, its memory and its ensemble setting
@@ -156,6 +162,7 @@ def _evaluate_variants(a: argparse.Namespace) -> list:
             normalize=n,
             prompts=pr,
             noise=noise if m == "mapvla" else "shared",
+            noise_scale=scale,
         )
         for p in a.perturbations
         for m in a.modes
@@ -175,6 +182,8 @@ def cmd_evaluate(a: argparse.Namespace) -> None:
         raise UserError("--normalize is the server's setting with --server (mapvla serve --normalize ...)")
     if a.server is not None and a.noise != "shared":
         raise UserError("--noise independent is evaluated in process, not through --server")
+    if a.server is not None and a.noise_scale != 1.0:
+        raise UserError("--noise-scale is evaluated in process, not through --server")
     if a.noise != "shared" and "mapvla" not in a.modes:
         raise UserError("--noise concerns the mapvla mode's two passes; --modes has no mapvla")
     if a.server is not None and a.prompts != ["library"]:
@@ -242,6 +251,8 @@ def cmd_diagnose(a: argparse.Namespace) -> None:
         raise UserError("--chunk-choice replays demonstrations: give them with --data and --policy")
     if a.replan < 1:
         raise UserError(f"--replan must be >= 1, got {a.replan}")
+    if not (math.isfinite(a.noise_scale) and a.noise_scale >= 0):
+        raise UserError(f"--noise-scale {a.noise_scale:g}: must be a finite number >= 0")
     from mapvla.offline.library import MemoryLibrary
 
     lib = MemoryLibrary.load(a.library)  # once, for both the diagnostics and the prompt losses
@@ -259,7 +270,9 @@ def cmd_diagnose(a: argparse.Namespace) -> None:
         if a.chunk_choice:
             from mapvla.experiments.chunk_choice import chunk_choice_markdown, chunk_choice_on_demos
 
-            cc = chunk_choice_on_demos(policy, lib, eps, replan=a.replan, noise=a.noise, prompts=a.prompts)
+            cc = chunk_choice_on_demos(
+                policy, lib, eps, replan=a.replan, noise=a.noise, prompts=a.prompts, noise_scale=a.noise_scale
+            )
             cc = dict(cc, dataset=str(a.data), library=str(a.library), policy=str(a.policy))
             out["chunk_choice"] = cc
             print(chunk_choice_markdown(cc), file=sys.stderr)
@@ -482,6 +495,13 @@ def build_parser() -> argparse.ArgumentParser:
         "each (the blend also chooses between two samples); independent makes the variant mapvla+independent",
     )
     s.add_argument(
+        "--noise-scale",
+        type=float,
+        default=1.0,
+        help="the policy's initial flow noise multiplied by this, in every mode (1: its own sampler; 0: every "
+        "sample from the prior's mean); another value makes every variant NAME+nsVALUE (base+ns0.5)",
+    )
+    s.add_argument(
         "--prompts",
         nargs="+",
         default=["library"],
@@ -580,6 +600,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="library",
         help="--chunk-choice: the library's prompts (the default) or a control (random: same-norm random ones; "
         "zero: none, so that only the choice between two samples is left)",
+    )
+    s.add_argument(
+        "--noise-scale",
+        type=float,
+        default=1.0,
+        help="--chunk-choice: the policy's initial flow noise multiplied by this (1: its own sampler; 0: none)",
     )
     s.set_defaults(func=cmd_diagnose)
     return p

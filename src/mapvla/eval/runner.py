@@ -21,6 +21,7 @@ import contextlib
 import importlib.util
 import io
 import json
+import math
 import os
 import time
 from collections import OrderedDict
@@ -81,6 +82,7 @@ class Variant:
     normalize: str = "none"  # the ensemble's distance (mapvla mode): "none" (the paper) or "action_std"
     prompts: str = "library"  # "library" (the tuned prompts) or "random" (the same-norm random control)
     noise: str = "shared"  # mapvla mode's two passes: one noise draw ("shared") or one each ("independent")
+    noise_scale: float = 1.0  # the policy's initial flow noise multiplied by this (1: its own sampler)
 
 
 @dataclass(frozen=True)
@@ -180,7 +182,17 @@ def protocol_identity(protocol: Protocol | dict) -> dict:
 def _variant_identity(v: dict) -> dict:
     d = {
         k: v.get(k, getattr(Variant, k, None))
-        for k in ("policy", "mode", "library", "perturbation", "temperature", "normalize", "prompts", "noise")
+        for k in (
+            "policy",
+            "mode",
+            "library",
+            "perturbation",
+            "temperature",
+            "normalize",
+            "prompts",
+            "noise",
+            "noise_scale",
+        )
     }
     d["server"] = v.get("server")
     for k in ("policy", "library"):
@@ -249,6 +261,12 @@ def check_evaluation(
             raise EvaluationError(f"{where}: noise {v.noise!r} is unknown; allowed: {', '.join(NOISE)}")
         if v.noise != "shared" and v.mode != "mapvla":
             raise EvaluationError(f"{where}: noise {v.noise!r} concerns mapvla mode's two passes, not {v.mode!r}")
+        if isinstance(v.noise_scale, bool) or not (
+            isinstance(v.noise_scale, (int, float)) and math.isfinite(v.noise_scale) and v.noise_scale >= 0
+        ):
+            raise EvaluationError(f"{where}: noise_scale {v.noise_scale!r}; must be a finite number >= 0")
+        if v.server is not None and v.noise_scale != 1.0:
+            raise EvaluationError(f"{where}: noise_scale {v.noise_scale} is evaluated in process, not through a server")
         if v.prompts != "library" and v.mode == "base":
             raise EvaluationError(f"{where}: prompts {v.prompts!r} needs a mode with prompts, not 'base'")
         try:
@@ -478,7 +496,12 @@ class EvalWorker:
             policy,
             library,
             AugmentConfig(
-                mode=v.mode, temperature=v.temperature, normalize=v.normalize, prompts=v.prompts, noise=v.noise
+                mode=v.mode,
+                temperature=v.temperature,
+                normalize=v.normalize,
+                prompts=v.prompts,
+                noise=v.noise,
+                noise_scale=float(v.noise_scale),
             ),
         )
         return agent, library is not None

@@ -72,6 +72,7 @@ def replay_choices(
     temperature: float = 1.0,
     noise: str = "shared",
     prompts: str = "library",
+    noise_scale: float = 1.0,
 ) -> dict:
     """Replay ``episodes`` (with images, not in ``library``) open loop; per-query arrays (see module doc).
 
@@ -95,7 +96,9 @@ def replay_choices(
             )
     _check_heldout(library, episodes)
     agent = MemoryAugmentedPolicy(
-        policy, library, AugmentConfig(mode="mapvla", temperature=temperature, noise=noise, prompts=prompts)
+        policy,
+        library,
+        AugmentConfig(mode="mapvla", temperature=temperature, noise=noise, prompts=prompts, noise_scale=noise_scale),
     )
     h = policy.action_horizon
     cols: dict[str, list] = {k: [] for k in ("episode", "task", "frame", "stage", "distance", "alpha")}
@@ -297,11 +300,20 @@ def chunk_choice_on_demos(
     noise: str = "shared",
     prompts: str = "library",
     resamples: int = 2000,
+    noise_scale: float = 1.0,
 ) -> dict:
     """:func:`replay_choices` then :func:`summarize_choices`, with the replay's settings (JSON-able)."""
-    arrays = replay_choices(policy, library, episodes, replan=replan, noise=noise, prompts=prompts)
+    arrays = replay_choices(
+        policy, library, episodes, replan=replan, noise=noise, prompts=prompts, noise_scale=noise_scale
+    )
     summary = summarize_choices(arrays, resamples=resamples)
-    settings = {"replan": int(replan), "horizon": int(policy.action_horizon), "noise": noise, "prompts": prompts}
+    settings = {
+        "replan": int(replan),
+        "horizon": int(policy.action_horizon),
+        "noise": noise,
+        "prompts": prompts,
+        "noise_scale": float(noise_scale),
+    }
     return {**settings, **summary}
 
 

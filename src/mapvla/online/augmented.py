@@ -41,6 +41,10 @@ PROMPTS = ("library", "random", "zero")
 # compares the prompts, not two random draws) or "independent" (the prompted pass gets its own draw, from a
 # second generator, so the base pass keeps the base mode's noise: the blend then also chooses between samples)
 NOISE = ("shared", "independent")
+# the initial noise of every flow sample is drawn as usual and multiplied by ``noise_scale`` (a sampling
+# temperature of the policy, applied to every pass of every mode): 1 is the policy's own sampler; 0 starts
+# every sample at the prior's mean, so the chunk no longer depends on the draw. The draws themselves are
+# unchanged, so a scaled variant stays paired with the unscaled one (same generator sequence per episode).
 
 
 @dataclass(frozen=True)
@@ -52,6 +56,7 @@ class AugmentConfig:
     normalize: str = "none"  # ensemble distance: "none" (the paper) or "action_std" (see NORMALIZE)
     prompts: str = "library"  # "library" (the method) or "random" (a control, see PROMPTS)
     noise: str = "shared"  # mapvla mode's two passes: "shared" or "independent" (see NOISE)
+    noise_scale: float = 1.0  # initial flow noise multiplied by this (1: the policy's sampler; see NOISE)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -64,6 +69,8 @@ class AugmentConfig:
             raise ValueError(f"unknown prompts {self.prompts!r}; choose one of {PROMPTS}")
         if self.noise not in NOISE:
             raise ValueError(f"unknown noise {self.noise!r}; choose one of {NOISE}")
+        if not (np.isfinite(self.noise_scale) and self.noise_scale >= 0):
+            raise ValueError(f"noise_scale must be finite and >= 0, got {self.noise_scale!r}")
 
 
 #: offset of the second generator's seed (``noise="independent"``): any fixed value apart from the episode seeds
@@ -186,7 +193,9 @@ class MemoryAugmentedPolicy:
         pol = self.policy
         inp = pol.prepare([observation])
         base = pol.embed_prefix(inp)
-        noise = torch.randn((1, pol.action_horizon, pol.action_dim), generator=self.generator).to(pol.device)
+        scale = float(self.config.noise_scale)
+        noise = torch.randn((1, pol.action_horizon, pol.action_dim), generator=self.generator) * scale
+        noise = noise.to(pol.device)
         steps = self.config.num_steps
         if mode == "base":
             chunk = pol.sample_actions(base, inp, noise, steps)[0]
@@ -202,7 +211,7 @@ class MemoryAugmentedPolicy:
             if self.config.noise == "shared":
                 noises = noise.repeat(2, 1, 1)
             else:
-                second = torch.randn((1, pol.action_horizon, pol.action_dim), generator=self.generator2)
+                second = torch.randn((1, pol.action_horizon, pol.action_dim), generator=self.generator2) * scale
                 noises = torch.cat([noise, second.to(pol.device)])
             out = pol.sample_actions(both, inp.repeat(2), noises, steps).cpu().numpy()
             a_base, a_mem = out[0], out[1]
