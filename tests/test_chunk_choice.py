@@ -1,5 +1,6 @@
 """The open-loop score of the ensemble's choice: summaries against brute force, the replay on a real tiny policy."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -144,6 +145,23 @@ def test_summary_and_markdown(setup):
     assert d["error"]["oracle"]["rel_to_base"] <= min(0.0, d["error"]["prompted"]["rel_to_base"]) + 1e-12
     md = chunk_choice_markdown(d)
     assert "oracle choice" in md and md.count("\n| ") >= len(SOURCES) + 2
+    assert d["noise_scale"] == 1.0 and "scaled" not in md
+
+
+def test_replay_at_noise_scale_zero_does_not_depend_on_the_episode_seed(setup):
+    """noise_scale 0: every sample starts at the prior's mean, so a held-out episode replayed under another
+    seed gives the same chunks, and the settings name the scale."""
+    policy, lib, _, heldout = setup
+    ep = heldout[0]
+    other = dataclasses.replace(ep, episode_index=ep.episode_index + 100)
+    a = replay_choices(policy, lib, [ep], replan=4, noise_scale=0.0)
+    b = replay_choices(policy, lib, [other], replan=4, noise_scale=0.0)
+    np.testing.assert_allclose(a["e_base"], b["e_base"], rtol=1e-6)
+    one = replay_choices(policy, lib, [ep], replan=4)
+    two = replay_choices(policy, lib, [other], replan=4)
+    assert not np.allclose(one["e_base"], two["e_base"], rtol=1e-3)
+    d = chunk_choice_on_demos(policy, lib, [ep], replan=4, resamples=50, noise_scale=0.0)
+    assert d["noise_scale"] == 0.0 and "initial noise scaled by 0" in chunk_choice_markdown(d)
 
 
 def test_refuses_the_librarys_own_demonstrations(setup):

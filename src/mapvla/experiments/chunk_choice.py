@@ -327,6 +327,8 @@ def chunk_choice_markdown(d: dict) -> str:
     noise = "one noise draw for both passes" if d.get("noise", "shared") == "shared" else "a noise draw per pass"
     if d.get("prompts", "library") != "library":
         noise += f", prompts: {d['prompts']} (a control)"
+    if d.get("noise_scale", 1.0) != 1.0:
+        noise += f", initial noise scaled by {d['noise_scale']:g}"
     lines = [
         f"Open-loop replay of {len(d['episodes'])} held-out demonstrations, {d['queries']} queries (every "
         f"{d['replan']} frames, chunks of {d['horizon']}, {noise}); squared error to the demonstrator's next actions, "
