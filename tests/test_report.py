@@ -247,6 +247,30 @@ def test_tagged_stage_prompts_are_paired_with_base_stage_and_their_own_full_meth
     )
 
 
+def test_a_scaled_sampler_is_its_own_family_paired_with_its_base_and_its_unscaled_self(tmp_path):
+    """``NAME+ns0`` variants: their section pairs each with ``base+ns0``, the rungs with each other and each with
+    the same variant at the policy's own sampler; they are not read as tagged prompts or ensemble options."""
+    eps = _episodes()
+    base = [e for e in eps if e["variant"] == "base"]
+    wins = {"base+ns0": 7, "stage+ns0": 8, "mapvla+ns0": 9, "mapvla+T1+ns0": 6}
+    for v, w in wins.items():
+        eps += [{**e, "variant": v, "success": e["trial"] < w} for e in base]
+    _write(tmp_path / "main", eps)
+    data = write_report(tmp_path / "report", {"main": tmp_path / "main"}, "pytest")
+    ns = data["paired_noise_scale"]["0"]
+    assert set(ns) == {
+        "stage+ns0 vs base+ns0", "mapvla+ns0 vs base+ns0", "mapvla+T1+ns0 vs base+ns0", "mapvla+ns0 vs stage+ns0",
+        "base+ns0 vs base", "stage+ns0 vs stage", "mapvla+ns0 vs mapvla",
+    }  # fmt: skip
+    assert ns["stage+ns0 vs base+ns0"]["difference"] == pytest.approx(0.1)  # 8/10 vs 7/10 per task
+    assert ns["base+ns0 vs base"]["difference"] == pytest.approx(0.2)  # 7/10 vs 5/10
+    assert ns["mapvla+ns0 vs mapvla"]["difference"] == pytest.approx(0.1)  # 9/10 vs 8/10
+    assert "paired_tagged_prompts" not in data
+    assert not any("ns0" in k for k in data.get("paired_ensemble_options", {}))
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert "### A scaled sampler: initial flow noise x 0" in md and "| base+ns0 | 70.0% (14/20)" in md
+
+
 def test_perturbation_table_says_which_cameras_each_perturbation_changes(tmp_path):
     eps = [
         dict(e, variant=f"{e['variant']}@{p}")

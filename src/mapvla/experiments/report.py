@@ -9,6 +9,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import os
+import re
 from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -244,10 +245,49 @@ def power_markdown(
 
 def tagged_prompt_variants(sec: Section) -> list[str]:
     """``universal+NAME``, ``task+NAME``, ``stage+NAME`` in the section, ordered by ablation rung then name
-    (perturbed variants, ``NAME@perturbation``, belong to the perturbation section)."""
+    (perturbed variants, ``NAME@perturbation``, belong to the perturbation section; a scaled sampler's,
+    ``NAME+nsS``, to :func:`noise_scale_families`)."""
     rung = {m: i for i, m in enumerate(ABLATION)}
-    found = [v for v in sec.cells if "+" in v and "@" not in v and v.split("+", 1)[0] in ("universal", "task", "stage")]
+    found = [
+        v
+        for v in sec.cells
+        if "+" in v
+        and "@" not in v
+        and v.split("+", 1)[0] in ("universal", "task", "stage")
+        and not _NOISE_SCALE.search(v)
+    ]
     return sorted(found, key=lambda v: (rung[v.split("+", 1)[0]], v))
+
+
+#: the suffix ``mapvla evaluate --noise-scale S`` gives every variant (the base included): ``NAME+nsS``
+_NOISE_SCALE = re.compile(r"\+ns([0-9][0-9.e+-]*)$")
+
+
+def noise_scale_families(sec: Section) -> dict[str, list[str]]:
+    """Variants run with a scaled sampler (``NAME+nsS``, no perturbation), by scale ``S`` (as named), each
+    list in ablation order (``base+nsS`` first) then by name."""
+    rung = {m: i for i, m in enumerate(ABLATION)}
+    fams: dict[str, list[str]] = {}
+    for v in sec.cells:
+        m = _NOISE_SCALE.search(v)
+        if m and "@" not in v:
+            fams.setdefault(m.group(1), []).append(v)
+    return {
+        s: sorted(vs, key=lambda v: (rung.get(v.split("+", 1)[0], len(rung)), v))
+        for s, vs in sorted(fams.items(), key=lambda kv: float(kv[0]))
+    }
+
+
+def noise_scale_pairs(variants: list[str], cells) -> list[tuple[str, str]]:
+    """The comparisons of one scale's family: every variant against that scale's base, each ablation rung
+    against the one below it (of those present), and every variant against itself at the policy's own sampler
+    (the name without ``+nsS``) where that ran too."""
+    scaled_base = next((v for v in variants if v.split("+", 1)[0] == "base"), None)
+    pairs = [(scaled_base, v) for v in variants if scaled_base and v != scaled_base]
+    rungs = [v for v in variants if v.split("+", 1)[0] in ABLATION and v.count("+") == 1]
+    pairs += [(a, b) for a, b in zip(rungs, rungs[1:], strict=False) if (a, b) not in pairs]
+    pairs += [(u, v) for v in variants if (u := _NOISE_SCALE.sub("", v)) in cells]
+    return pairs
 
 
 def _n_seeds(cells: dict[int, Cell]) -> int:
@@ -956,7 +996,9 @@ def write_report(
             data["paired_main_by_block"] = by_block
         # variants of the full method with another ensemble setting (``mapvla+action_std``), run into the same
         # folder: paired with the base and with the paper's MAP-VLA on the same episodes
-        options = sorted(v for v in sec.cells if v.startswith("mapvla+") and "@" not in v)
+        options = sorted(
+            v for v in sec.cells if v.startswith("mapvla+") and "@" not in v and not _NOISE_SCALE.search(v)
+        )
         if options:
             md += [
                 "Other settings of MAP-VLA (`+action_std`: the ensemble distance over the demos' action std; "
@@ -1035,6 +1077,23 @@ def write_report(
             if tag_md:
                 md += [tag_md, ""]
             data["paired_tagged_prompts"] = tag
+        for scale, fam in noise_scale_families(sec).items():
+            md += [
+                f"### A scaled sampler: initial flow noise x {scale}",
+                "",
+                f"`mapvla evaluate --noise-scale {scale}`: every pass of every variant samples from {scale} times "
+                "the same noise draw (0: from the prior's mean, so one sample no longer depends on the draw). "
+                "Each variant against the base at that scale, the rungs against each other, and each against "
+                "itself at the policy's own sampler, on the same (task, init state, seed):",
+                "",
+            ]
+            fam_sec = common_units(sec, fam)
+            md += [_protocol_line(fam_sec), "", summary_table(fam_sec, fam, ABLATION_LABELS), ""]
+            pairs = noise_scale_pairs(fam, sec.cells)
+            ns_md, ns = paired_rows(sec, pairs)
+            if ns_md:
+                md += [ns_md, ""]
+            data.setdefault("paired_noise_scale", {})[scale] = ns
         md = blocks.setdefault(6, [])
         md += ["## 6. Partial and complete success (two-part tasks)", "", _protocol_line(main_sec), ""]
         md += [
