@@ -294,3 +294,32 @@ def test_noise_scale_multiplies_every_pass_initial_noise(setup):
     for bad in (-0.1, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="noise_scale must be finite and >= 0"):
             AugmentConfig(noise_scale=bad)
+
+
+def test_first_pass_prompted_makes_both_passes_stage_prompted_samples(setup):
+    """first_pass="prompted": the first pass is the stage-prompted sample under the base noise (the stage mode's
+    chunk), the second the prompted sample under the second draw; with noise="shared" both passes coincide."""
+    policy, lib, eps = setup
+    ep = eps[1]
+    key = lib.tasks[lib.task_position(ep.instruction)].key
+
+    def act(cfg):
+        agent = MemoryAugmentedPolicy(policy, lib, cfg)
+        agent.reset(key, seed=6)
+        for t in range(4):
+            agent.observe(ep.states[t])
+        return agent.act(obs_of(ep, 4)), dict(agent.last_chunks)
+
+    stage = act(AugmentConfig(mode="stage"))[0]
+    both = act(AugmentConfig(mode="mapvla", noise="independent", first_pass="prompted"))[1]
+    ind = act(AugmentConfig(mode="mapvla", noise="independent"))[1]
+    np.testing.assert_allclose(both["base"], stage, atol=1e-5)
+    np.testing.assert_allclose(both["prompted"], ind["prompted"], atol=1e-5)
+    assert not np.allclose(both["base"], ind["base"], atol=1e-4)
+    shared = act(AugmentConfig(mode="mapvla", first_pass="prompted"))
+    np.testing.assert_allclose(shared[1]["base"], shared[1]["prompted"], atol=1e-5)
+    np.testing.assert_allclose(shared[0], stage, atol=1e-5)
+    with pytest.raises(ValueError, match="unknown first_pass 'memory'"):
+        AugmentConfig(first_pass="memory")
+    with pytest.raises(ValueError, match="first_pass 'prompted' concerns mapvla mode"):
+        AugmentConfig(mode="stage", first_pass="prompted")

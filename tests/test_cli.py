@@ -246,3 +246,21 @@ def test_a_noise_scale_names_every_variant_the_base_included(capsys):
     with pytest.raises(SystemExit):
         main(argv)
     assert "--noise-scale is evaluated in process" in capsys.readouterr().err
+
+
+def test_first_pass_prompted_is_a_variant_of_the_full_method_only(capsys):
+    a = evaluate_args(
+        "--policy", POLICY, "--library", LIBRARY, "--modes", "base", "stage", "mapvla", "--first-pass", "prompted",
+        "--noise", "independent", "--temperature", "1e9", "--tag", "T1e9",
+    )  # fmt: skip
+    vs = {v.name: v for v in _evaluate_variants(a)}
+    assert list(vs) == ["base", "stage+T1e9", "mapvla+both+independent+T1e9"]
+    assert vs["mapvla+both+independent+T1e9"].first_pass == "prompted"
+    assert vs["stage+T1e9"].first_pass == vs["base"].first_pass == "base"
+    for extra, message in (
+        (["--policy", POLICY, "--modes", "stage", "--library", LIBRARY], "--modes has no mapvla"),
+        (["--server", "ws://localhost:1", "--modes", "mapvla"], "not through --server"),
+    ):
+        with pytest.raises(SystemExit):
+            main(["evaluate", "--first-pass", "prompted", "--out", "x", *extra])
+        assert message in capsys.readouterr().err

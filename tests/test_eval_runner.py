@@ -77,6 +77,8 @@ def test_variant_mistakes_are_one_line_errors(tmp_path):
         ([Variant("x", POLICY, noise="fresh")], r"variant 'x': noise 'fresh' is unknown; allowed: shared"),
         ([Variant("x", POLICY, noise="independent")], r"noise 'independent' concerns mapvla mode's two passes"),
         ([Variant("x", "", server="http://host:1")], r"server 'http://host:1'; must be a ws:// or wss:// URL"),
+        ([Variant("x", POLICY, first_pass="twice")], r"variant 'x': first_pass 'twice' is unknown; allowed: base"),
+        ([Variant("x", POLICY, first_pass="prompted")], r"first_pass 'prompted' concerns mapvla mode's two passes"),
         ([Variant("x", POLICY, noise_scale=-0.5)], r"variant 'x': noise_scale -0.5; must be a finite number >= 0"),
         ([Variant("x", POLICY, noise_scale=float("nan"))], r"variant 'x': noise_scale nan; must be a finite"),
         ([Variant("x", "", server="ws://h:1", noise_scale=0.0)], r"noise_scale 0.0 is evaluated in process"),

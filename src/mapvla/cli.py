@@ -115,7 +115,7 @@ def _check_tag(a: argparse.Namespace) -> str | None:
         return None
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", tag):
         raise UserError(f"--tag {tag!r}: letters, digits, '_', '.' and '-' only (it becomes part of variant names)")
-    if tag in (*NORMALIZE, *PROMPTS, *NOISE):
+    if tag in (*NORMALIZE, *PROMPTS, *NOISE, "both"):
         raise UserError(f"--tag {tag!r}: reserved (a --normalize, --prompts or --noise setting of that name exists)")
     if all(m == "base" for m in a.modes):
         raise UserError("--tag names the memory-mode variants (mapvla+TAG); --modes base has none")
@@ -131,12 +131,15 @@ def _evaluate_variants(a: argparse.Namespace) -> list:
 
     noise = getattr(a, "noise", "shared")
     scale = float(getattr(a, "noise_scale", 1.0))
+    first_pass = getattr(a, "first_pass", "base")
     if not (math.isfinite(scale) and scale >= 0):
         raise UserError(f"--noise-scale {scale:g}: must be a finite number >= 0 (1: the policy's own sampler)")
 
     def name(mode: str, norm: str, pert: str, prompts: str = "library") -> str:
         n = mode if norm == "none" else f"{mode}+{norm}"
         n = n if prompts == "library" else f"{n}+{prompts}"
+        # both passes prompted: named "+both" (the first pass is the base in the paper's method)
+        n = n if first_pass == "base" or mode != "mapvla" else f"{n}+both"
         n = n if noise == "shared" or mode != "mapvla" else f"{n}+{noise}"
         n = n if tag is None or mode == "base" else f"{n}+{tag}"
         # a scaled sampler changes every mode, the base included: each is its own paired variant (base+ns0.5)
@@ -163,6 +166,7 @@ def _evaluate_variants(a: argparse.Namespace) -> list:
             prompts=pr,
             noise=noise if m == "mapvla" else "shared",
             noise_scale=scale,
+            first_pass=first_pass if m == "mapvla" else "base",
         )
         for p in a.perturbations
         for m in a.modes
@@ -184,6 +188,11 @@ def cmd_evaluate(a: argparse.Namespace) -> None:
         raise UserError("--noise independent is evaluated in process, not through --server")
     if a.server is not None and a.noise_scale != 1.0:
         raise UserError("--noise-scale is evaluated in process, not through --server")
+    if a.first_pass != "base" and (a.server is not None or "mapvla" not in a.modes):
+        raise UserError(
+            "--first-pass concerns the mapvla mode's two passes, evaluated in process"
+            + ("; not through --server" if a.server is not None else "; --modes has no mapvla")
+        )
     if a.noise != "shared" and "mapvla" not in a.modes:
         raise UserError("--noise concerns the mapvla mode's two passes; --modes has no mapvla")
     if a.server is not None and a.prompts != ["library"]:
@@ -476,7 +485,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["base", "universal", "task", "stage", "mapvla"],
     )
     s.add_argument("--perturbations", nargs="+", default=["none"])
-    from mapvla.online.augmented import NOISE, NORMALIZE, PROMPTS
+    from mapvla.online.augmented import FIRST_PASS, NOISE, NORMALIZE, PROMPTS
 
     s.add_argument("--temperature", type=float, default=1.0, help="ensembling temperature (mapvla; paper: 1)")
     s.add_argument(
@@ -493,6 +502,14 @@ def build_parser() -> argparse.ArgumentParser:
         choices=NOISE,
         help="mapvla's two passes: one noise draw for both (the default: the blend compares the prompts) or one "
         "each (the blend also chooses between two samples); independent makes the variant mapvla+independent",
+    )
+    s.add_argument(
+        "--first-pass",
+        default="base",
+        choices=FIRST_PASS,
+        help="mapvla's first pass: the base prefix (the paper) or prompted (a control: both passes get the stage "
+        "prompt; with --noise independent --temperature 1e9, the stage prompt's two samples averaged); prompted "
+        "makes the variant mapvla+both",
     )
     s.add_argument(
         "--noise-scale",

@@ -83,6 +83,7 @@ class Variant:
     prompts: str = "library"  # "library" (the tuned prompts) or "random" (the same-norm random control)
     noise: str = "shared"  # mapvla mode's two passes: one noise draw ("shared") or one each ("independent")
     noise_scale: float = 1.0  # the policy's initial flow noise multiplied by this (1: its own sampler)
+    first_pass: str = "base"  # mapvla mode's first pass: the base prefix (the paper) or "prompted" (a control)
 
 
 @dataclass(frozen=True)
@@ -192,6 +193,7 @@ def _variant_identity(v: dict) -> dict:
             "prompts",
             "noise",
             "noise_scale",
+            "first_pass",
         )
     }
     d["server"] = v.get("server")
@@ -211,7 +213,7 @@ def check_evaluation(
 
     ``init_states``: the number of init states of each task of the suite (default: read from LIBERO)."""
     from mapvla.envs.perturbations import get_perturbation
-    from mapvla.online.augmented import MODES, NOISE, NORMALIZE, PROMPTS
+    from mapvla.online.augmented import FIRST_PASS, MODES, NOISE, NORMALIZE, PROMPTS
 
     if not variants:
         raise EvaluationError("variants: none given; evaluate needs at least one")
@@ -267,6 +269,13 @@ def check_evaluation(
             raise EvaluationError(f"{where}: noise_scale {v.noise_scale!r}; must be a finite number >= 0")
         if v.server is not None and v.noise_scale != 1.0:
             raise EvaluationError(f"{where}: noise_scale {v.noise_scale} is evaluated in process, not through a server")
+        if v.first_pass not in FIRST_PASS:
+            raise EvaluationError(f"{where}: first_pass {v.first_pass!r} is unknown; allowed: {', '.join(FIRST_PASS)}")
+        if v.first_pass != "base" and (v.mode != "mapvla" or v.server is not None):
+            raise EvaluationError(
+                f"{where}: first_pass {v.first_pass!r} concerns mapvla mode's two passes in process, not {v.mode!r}"
+                + (" through a server" if v.server is not None else "")
+            )
         if v.prompts != "library" and v.mode == "base":
             raise EvaluationError(f"{where}: prompts {v.prompts!r} needs a mode with prompts, not 'base'")
         try:
@@ -502,6 +511,7 @@ class EvalWorker:
                 prompts=v.prompts,
                 noise=v.noise,
                 noise_scale=float(v.noise_scale),
+                first_pass=v.first_pass,
             ),
         )
         return agent, library is not None

@@ -41,6 +41,10 @@ PROMPTS = ("library", "random", "zero")
 # compares the prompts, not two random draws) or "independent" (the prompted pass gets its own draw, from a
 # second generator, so the base pass keeps the base mode's noise: the blend then also chooses between samples)
 NOISE = ("shared", "independent")
+# mapvla mode's first pass: "base" (the paper: the frozen policy's own prefix) or "prompted" (a control: the
+# first pass gets the stage prompt too, so both passes are prompted samples; with noise="independent" and a
+# plain average it is the stage prompt at the full method's compute, two samples averaged)
+FIRST_PASS = ("base", "prompted")
 # the initial noise of every flow sample is drawn as usual and multiplied by ``noise_scale`` (a sampling
 # temperature of the policy, applied to every pass of every mode): 1 is the policy's own sampler; 0 starts
 # every sample at the prior's mean, so the chunk no longer depends on the draw. The draws themselves are
@@ -57,6 +61,7 @@ class AugmentConfig:
     prompts: str = "library"  # "library" (the method) or "random" (a control, see PROMPTS)
     noise: str = "shared"  # mapvla mode's two passes: "shared" or "independent" (see NOISE)
     noise_scale: float = 1.0  # initial flow noise multiplied by this (1: the policy's sampler; see NOISE)
+    first_pass: str = "base"  # mapvla mode's first pass: "base" (the paper) or "prompted" (see FIRST_PASS)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -69,6 +74,10 @@ class AugmentConfig:
             raise ValueError(f"unknown prompts {self.prompts!r}; choose one of {PROMPTS}")
         if self.noise not in NOISE:
             raise ValueError(f"unknown noise {self.noise!r}; choose one of {NOISE}")
+        if self.first_pass not in FIRST_PASS:
+            raise ValueError(f"unknown first_pass {self.first_pass!r}; choose one of {FIRST_PASS}")
+        if self.first_pass != "base" and self.mode != "mapvla":
+            raise ValueError(f"first_pass {self.first_pass!r} concerns mapvla mode's two passes, not {self.mode!r}")
         if not (np.isfinite(self.noise_scale) and self.noise_scale >= 0):
             raise ValueError(f"noise_scale must be finite and >= 0, got {self.noise_scale!r}")
 
@@ -204,10 +213,9 @@ class MemoryAugmentedPolicy:
             chunk = pol.sample_actions(base.add(v), inp, noise, steps)[0]
         else:
             v = self._prompt("stage", self.stage).to(pol.device)
-            both = PrefixEmbedding(
-                torch.cat([base.tokens, base.tokens + v.to(base.tokens.dtype)]),
-                torch.cat([base.mask, base.mask]),
-            )
+            prompted = base.tokens + v.to(base.tokens.dtype)
+            first = prompted if self.config.first_pass == "prompted" else base.tokens
+            both = PrefixEmbedding(torch.cat([first, prompted]), torch.cat([base.mask, base.mask]))
             if self.config.noise == "shared":
                 noises = noise.repeat(2, 1, 1)
             else:
