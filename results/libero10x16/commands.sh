@@ -225,6 +225,36 @@ python scripts/pool_blocks.py results/libero10x16/lr3e-4/eval-b --pairs base:map
   --markdown results/libero10x16/lr3e-4/controls.md --json results/libero10x16/lr3e-4/controls.json
 mapvla report --main results/libero10x16/lr3e-4/eval-b --library artifacts/memory-libero10x16-lr3e-4 \
   --prompt-losses results/libero10x16/lr3e-4/prompt_losses_fresh.json --out results/libero10x16/lr3e-4/report-b
+# 2026-12-24, 06:02-08:00 UTC (the same family-26 EPYC, 2 workers / 2 processes, nice 5): the sampler's noise
+# scaled (--noise-scale), chosen open loop on the held-out demos, then rolled out beside eval-b's arms; and the
+# stage prompt at the full method's compute (--first-pass prompted: both passes prompted, plainly averaged)
+for S in 0 0.25 0.5 0.75; do   # 2.3-3.2 min each, two at a time
+  mapvla diagnose --library artifacts/memory-libero10x16-lr3e-4 --policy artifacts/pi0tiny-libero10x16/checkpoint \
+    --data runs/data/libero10 --episodes $H --chunk-choice --noise-scale $S \
+    --out results/libero10x16/lr3e-4/noise_scale/chunk_choice_ns$S.json
+done
+L10="--policy artifacts/pi0tiny-libero10x16/checkpoint --library artifacts/memory-libero10x16-lr3e-4
+  --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.trials 10 --protocol.seeds 7 --workers 2 --out runs/l10/eval/lr3e4-b"
+# universal+ns0 and task+ns0 stopped at 33 / 32 pairs (06:08-06:41), the other three to 100 (06:41-07:11)
+mapvla evaluate $L10 --modes base universal task stage mapvla --noise-scale 0 --protocol.first_trial 10
+mapvla evaluate $L10 --modes base stage mapvla --noise-scale 0 --protocol.first_trial 10
+for first in 10 0; do   # 07:11-07:45
+  mapvla evaluate $L10 --modes mapvla --first-pass prompted --noise independent --temperature 1e9 --tag T1e9 \
+    --protocol.first_trial $first
+done
+mapvla evaluate $L10 --modes stage --protocol.first_trial 0   # 07:44-07:58
+python scripts/pool_blocks.py results/libero10x16/lr3e-4/eval-b --pairs base:base+ns0 base+ns0:stage+ns0 \
+  base+ns0:mapvla+ns0 stage+ns0:mapvla+ns0 stage:stage+ns0 mapvla:mapvla+ns0 base+ns0:mapvla+zero+independent+T1e9 \
+  base+ns0:universal+ns0 base+ns0:task+ns0 universal+ns0:task+ns0 task+ns0:stage+ns0 universal:universal+ns0 \
+  task:task+ns0 --markdown results/libero10x16/lr3e-4/noise_scale/closed_loop.md \
+  --json results/libero10x16/lr3e-4/noise_scale/closed_loop.json
+python scripts/pool_blocks.py results/libero10x16/lr3e-4/eval-b --pairs mapvla+zero+independent+T1e9:mapvla+both+independent+T1e9 \
+  stage:mapvla+both+independent+T1e9 base:stage base:mapvla+both+independent+T1e9 mapvla+zero+independent+T1e9:stage \
+  mapvla+independent+T1e9:mapvla+both+independent+T1e9 universal:stage mapvla+independent:mapvla+both+independent+T1e9 \
+  mapvla:mapvla+both+independent+T1e9 \
+  --markdown results/libero10x16/lr3e-4/stage_two_samples.md --json results/libero10x16/lr3e-4/stage_two_samples.json
+mapvla report --main results/libero10x16/lr3e-4/eval-b --library artifacts/memory-libero10x16-lr3e-4 \
+  --prompt-losses results/libero10x16/lr3e-4/prompt_losses_fresh.json --out results/libero10x16/lr3e-4/report-b
 # the recorded report (few-shot section, init 0-9, after the first block; re-run after each later one, last
 # at 05:31 UTC with few-shot on init 0-19)
 mapvla report --main results/libero10x16/eval --perturbations results/libero10x16/lr3e-4/perturbations \
