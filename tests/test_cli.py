@@ -197,6 +197,8 @@ def test_independent_noise_is_a_variant_of_the_full_method_only(capsys):
         ("random", ["mapvla"], "reserved"),
         ("action_std", ["mapvla"], "reserved"),
         ("independent", ["mapvla"], "reserved"),
+        ("both", ["mapvla"], "--first-pass setting"),
+        ("ns0.5", ["mapvla"], "--noise-scale S variant"),
         ("new", ["base"], "--modes base has none"),
     ],
 )

@@ -116,7 +116,11 @@ def _check_tag(a: argparse.Namespace) -> str | None:
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", tag):
         raise UserError(f"--tag {tag!r}: letters, digits, '_', '.' and '-' only (it becomes part of variant names)")
     if tag in (*NORMALIZE, *PROMPTS, *NOISE, "both"):
-        raise UserError(f"--tag {tag!r}: reserved (a --normalize, --prompts or --noise setting of that name exists)")
+        raise UserError(
+            f"--tag {tag!r}: reserved (a --normalize, --prompts, --noise or --first-pass setting of that name exists)"
+        )
+    if re.fullmatch(r"ns[0-9].*", tag):
+        raise UserError(f"--tag {tag!r}: reserved (nsS names a --noise-scale S variant)")
     if all(m == "base" for m in a.modes):
         raise UserError("--tag names the memory-mode variants (mapvla+TAG); --modes base has none")
     return tag
