@@ -255,6 +255,10 @@ python scripts/pool_blocks.py results/libero10x16/lr3e-4/eval-b --pairs mapvla+z
   --markdown results/libero10x16/lr3e-4/stage_two_samples.md --json results/libero10x16/lr3e-4/stage_two_samples.json
 mapvla report --main results/libero10x16/lr3e-4/eval-b --library artifacts/memory-libero10x16-lr3e-4 \
   --prompt-losses results/libero10x16/lr3e-4/prompt_losses_fresh.json --out results/libero10x16/lr3e-4/report-b
+# 08:36-08:52 UTC, cut by `timeout 960` at 92 of 100 episodes: the task prompt on init 0-9 of this host too
+mapvla evaluate $L10 --modes task --protocol.first_trial 0
+python scripts/pool_blocks.py results/libero10x16/lr3e-4/eval-b --pairs base:task universal:task task:stage \
+  --markdown results/libero10x16/lr3e-4/task_rung_b.md --json results/libero10x16/lr3e-4/task_rung_b.json
 # the recorded report (few-shot section, init 0-9, after the first block; re-run after each later one, last
 # at 05:31 UTC with few-shot on init 0-19)
 mapvla report --main results/libero10x16/eval --perturbations results/libero10x16/lr3e-4/perturbations \
