@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -136,7 +135,9 @@ def _evaluate_variants(a: argparse.Namespace) -> list:
     noise = getattr(a, "noise", "shared")
     scale = float(getattr(a, "noise_scale", 1.0))
     first_pass = getattr(a, "first_pass", "base")
-    if not (math.isfinite(scale) and scale >= 0):
+    from mapvla.online.augmented import valid_noise_scale
+
+    if not valid_noise_scale(scale):
         raise UserError(f"--noise-scale {scale:g}: must be a finite number >= 0 (1: the policy's own sampler)")
 
     def name(mode: str, norm: str, pert: str, prompts: str = "library") -> str:
@@ -264,7 +265,9 @@ def cmd_diagnose(a: argparse.Namespace) -> None:
         raise UserError("--chunk-choice replays demonstrations: give them with --data and --policy")
     if a.replan < 1:
         raise UserError(f"--replan must be >= 1, got {a.replan}")
-    if not (math.isfinite(a.noise_scale) and a.noise_scale >= 0):
+    from mapvla.online.augmented import valid_noise_scale
+
+    if not valid_noise_scale(a.noise_scale):
         raise UserError(f"--noise-scale {a.noise_scale:g}: must be a finite number >= 0")
     from mapvla.offline.library import MemoryLibrary
 

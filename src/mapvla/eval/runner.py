@@ -21,7 +21,6 @@ import contextlib
 import importlib.util
 import io
 import json
-import math
 import os
 import time
 from collections import OrderedDict
@@ -213,7 +212,7 @@ def check_evaluation(
 
     ``init_states``: the number of init states of each task of the suite (default: read from LIBERO)."""
     from mapvla.envs.perturbations import get_perturbation
-    from mapvla.online.augmented import FIRST_PASS, MODES, NOISE, NORMALIZE, PROMPTS
+    from mapvla.online.augmented import FIRST_PASS, MODES, NOISE, NORMALIZE, PROMPTS, valid_noise_scale
 
     if not variants:
         raise EvaluationError("variants: none given; evaluate needs at least one")
@@ -263,9 +262,7 @@ def check_evaluation(
             raise EvaluationError(f"{where}: noise {v.noise!r} is unknown; allowed: {', '.join(NOISE)}")
         if v.noise != "shared" and v.mode != "mapvla":
             raise EvaluationError(f"{where}: noise {v.noise!r} concerns mapvla mode's two passes, not {v.mode!r}")
-        if isinstance(v.noise_scale, bool) or not (
-            isinstance(v.noise_scale, (int, float)) and math.isfinite(v.noise_scale) and v.noise_scale >= 0
-        ):
+        if not valid_noise_scale(v.noise_scale):
             raise EvaluationError(f"{where}: noise_scale {v.noise_scale!r}; must be a finite number >= 0")
         if v.server is not None and v.noise_scale != 1.0:
             raise EvaluationError(f"{where}: noise_scale {v.noise_scale} is evaluated in process, not through a server")

@@ -13,6 +13,8 @@ ensembling) and ``mapvla`` (the full method).
 
 from __future__ import annotations
 
+import math
+import numbers
 import time
 from dataclasses import dataclass
 
@@ -51,6 +53,12 @@ FIRST_PASS = ("base", "prompted")
 # unchanged, so a scaled variant stays paired with the unscaled one (same generator sequence per episode).
 
 
+def valid_noise_scale(x) -> bool:
+    """Whether ``x`` can be a noise scale: a real number (not a bool), finite and >= 0. The one test behind
+    every check of the setting (the config, the evaluation's variants, the command line)."""
+    return not isinstance(x, bool) and isinstance(x, numbers.Real) and math.isfinite(x) and x >= 0
+
+
 @dataclass(frozen=True)
 class AugmentConfig:
     mode: str = "mapvla"
@@ -78,7 +86,7 @@ class AugmentConfig:
             raise ValueError(f"unknown first_pass {self.first_pass!r}; choose one of {FIRST_PASS}")
         if self.first_pass != "base" and self.mode != "mapvla":
             raise ValueError(f"first_pass {self.first_pass!r} concerns mapvla mode's two passes, not {self.mode!r}")
-        if not (np.isfinite(self.noise_scale) and self.noise_scale >= 0):
+        if not valid_noise_scale(self.noise_scale):
             raise ValueError(f"noise_scale must be finite and >= 0, got {self.noise_scale!r}")
 
 
