@@ -234,6 +234,80 @@ def test_tune_config_errors():
         TuneConfig(balance="tasks")
     with pytest.raises(ValueError, match="TuneConfig.prompt_bound must be >= 0"):
         TuneConfig(prompt_bound=-1.0)
+    for bad in (-0.5, float("nan"), float("inf"), True):
+        with pytest.raises(ValueError, match="TuneConfig.noise_scale must be a finite number >= 0"):
+            TuneConfig(noise_scale=bad)
+
+
+def test_fixed_evaluation_at_a_noise_scale_matches_the_loss_at_that_scale(policy, tiny_frames):
+    """The evaluation draws are the unscaled ones times S; at S = 0 the loss is the flow loss of the segment from
+    the prior's mean to the action, computed here directly from the policy's loss with zero noise."""
+    from mapvla.offline.tuning import FixedEval
+
+    freeze(policy)
+    rows = np.zeros(len(tiny_frames), dtype=np.int64)
+    one = FixedEval(policy, tiny_frames, rows, 1, per_prompt=6, draws=3, seed=5)
+    half = FixedEval(policy, tiny_frames, rows, 1, per_prompt=6, draws=3, seed=5, noise_scale=0.5)
+    zero = FixedEval(policy, tiny_frames, rows, 1, per_prompt=6, draws=3, seed=5, noise_scale=0.0)
+    torch.testing.assert_close(half.noise, 0.5 * one.noise)
+    assert torch.equal(zero.tau, one.tau) and not torch.any(zero.noise)
+    b = tiny_frames.batch(zero.idx, policy.action_horizon)
+    inp = policy.prepare_arrays(b["images"], b["states"], b["instructions"])
+    with torch.no_grad():
+        pre = policy.embed_prefix(inp)
+        ref = torch.stack(
+            [
+                policy.flow_matching_loss(
+                    pre, inp, b["actions"], torch.zeros_like(b["actions"]), zero.tau[k], b["action_mask"]
+                )
+                for k in range(3)
+            ]
+        ).mean(0)
+    np.testing.assert_allclose(zero.base, ref.numpy(), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(zero.base, one.base)
+
+
+def test_a_prompt_tuned_at_noise_scale_zero_learns_at_that_scale(policy, tiny_frames):
+    frames = shifted_frames(tiny_frames, stage=1, shift=0.8)
+    lay = PromptLayout("stage", (2, 2))
+    index = lay.index(frames.task, frames.stages)
+    stage1 = np.flatnonzero(frames.stages == 1)
+    base0 = stage_losses(policy, frames, index, None, stage1, noise_scale=0.0)
+    cfg = TuneConfig(steps=120, batch_size=16, lr=2e-2, warmup_steps=5, noise_scale=0.0)
+    res = tune_prompts(policy, frames, index, lay.num_prompts, cfg, progress=False)
+    tuned0 = stage_losses(policy, frames, index, res.prompts, stage1, noise_scale=0.0)
+    assert tuned0 < 0.8 * base0, (base0, tuned0)
+    # the tuning's own evaluation was at the scale too: its base loss is the S = 0 one, not the S = 1 one
+    from mapvla.offline.tuning import FixedEval, _eval_record
+
+    def logged_base(scale):
+        ev = FixedEval(
+            policy,
+            frames,
+            index,
+            lay.num_prompts,
+            cfg.eval_frames,
+            cfg.eval_flow_samples,
+            cfg.eval_seed,
+            noise_scale=scale,
+        )
+        pp = ev.per_prompt(ev.base)
+        return _eval_record(0, pp, pp, ev)["base_loss"]
+
+    assert res.eval_log[0]["base_loss"] == pytest.approx(logged_base(0.0), rel=1e-6)
+    assert res.eval_log[0]["base_loss"] != pytest.approx(logged_base(1.0), rel=1e-3)
+
+
+def test_resume_check_of_a_default_config_is_unchanged_by_the_noise_scale_setting():
+    from dataclasses import asdict
+
+    from mapvla.offline.tuning import _tune_hash
+    from mapvla.policies.base import config_hash
+
+    d = asdict(TuneConfig())
+    del d["noise_scale"]
+    assert _tune_hash(TuneConfig()) == config_hash(d)
+    assert _tune_hash(TuneConfig(noise_scale=0.0)) != _tune_hash(TuneConfig())
 
 
 def test_build_writes_tuning_report_with_heldout(policy, tmp_path):

@@ -265,7 +265,7 @@ def cmd_diagnose(a: argparse.Namespace) -> None:
         raise UserError("--chunk-choice replays demonstrations: give them with --data and --policy")
     if a.replan < 1:
         raise UserError(f"--replan must be >= 1, got {a.replan}")
-    from mapvla.online.augmented import valid_noise_scale
+    from mapvla.shared.checks import valid_noise_scale
 
     if not valid_noise_scale(a.noise_scale):
         raise UserError(f"--noise-scale {a.noise_scale:g}: must be a finite number >= 0")
@@ -282,7 +282,8 @@ def cmd_diagnose(a: argparse.Namespace) -> None:
         ds = _open_dataset(a.data)
         ids = list(a.episodes) if a.episodes else list(ds.episode_indices)
         eps = [ds.episode(i, images=True, resize=policy.frame_transform()) for i in ids]
-        out["prompt_losses"] = dict(prompt_losses_on_demos(policy, lib, eps), dataset=str(a.data))
+        losses = prompt_losses_on_demos(policy, lib, eps, noise_scale=a.noise_scale)
+        out["prompt_losses"] = dict(losses, dataset=str(a.data))
         if a.chunk_choice:
             from mapvla.experiments.chunk_choice import chunk_choice_markdown, chunk_choice_on_demos
 
@@ -629,7 +630,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--noise-scale",
         type=float,
         default=1.0,
-        help="--chunk-choice: the policy's initial flow noise multiplied by this (1: its own sampler; 0: none)",
+        help="the policy's flow noise multiplied by this, in the prompts' losses (--data) and in --chunk-choice's "
+        "samples (1: its own sampler; 0: none; a library tuned at S is measured at S)",
     )
     s.set_defaults(func=cmd_diagnose)
     return p

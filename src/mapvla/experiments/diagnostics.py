@@ -145,9 +145,11 @@ def prompt_losses_on_demos(
     draws: int = 4,
     seed: int = 123,
     resamples: int = 2000,
+    noise_scale: float = 1.0,
 ) -> dict:
     """The flow-matching loss of the library's prompts against the base's on ``episodes`` (loaded with images),
-    with the same fixed noise and flow time for both. Each episode is labelled with stages by alignment to its
+    with the same fixed noise and flow time for both (the noise times ``noise_scale``: a library tuned at a
+    scale is measured at it). Each episode is labelled with stages by alignment to its
     task's reference (found by task identity). Per granularity: frame means, the relative change with a 95%
     bootstrap interval over episodes (frames of one episode are not independent), how many prompts are below
     the base; for stage prompts also the change per task."""
@@ -161,9 +163,13 @@ def prompt_losses_on_demos(
     task_pos, stage = pos[frames.episode], np.concatenate(labels)
     rng = np.random.default_rng(seed)
     out: dict = {"episodes": [int(e.episode_index) for e in episodes], "frames": len(frames)}
+    if noise_scale != 1.0:  # absent at the default, so earlier files read the same
+        out["noise_scale"] = float(noise_scale)
     for g in [g for g in ("stage", "task", "universal") if g in library.prompts]:
         lay = library.layout(g)
-        ev = FixedEval(policy, frames, lay.index(task_pos, stage), lay.num_prompts, caps[g], draws, seed)
+        ev = FixedEval(
+            policy, frames, lay.index(task_pos, stage), lay.num_prompts, caps[g], draws, seed, noise_scale=noise_scale
+        )
         prompted, base = ev.frame_losses(library.prompts[g]), ev.base
         ep = frames.episode[ev.idx]
         members = [np.flatnonzero(ep == e) for e in np.unique(ep)]

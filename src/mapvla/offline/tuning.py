@@ -50,6 +50,7 @@ from tqdm import tqdm
 from mapvla.data.frames import FrameSet
 from mapvla.offline.prompts import SoftPromptBank
 from mapvla.policies.base import PrefixEmbedding, VLAPolicy, config_hash
+from mapvla.shared.checks import valid_noise_scale
 from mapvla.shared.errors import InputError
 from mapvla.shared.train_state import check_meta, has_run_state, load_run_state, save_run_state
 
@@ -73,6 +74,11 @@ class TuneConfig:
     init_std: float = 0.0
     seed: int = 0
     flow_samples: int = 4  # (noise, time) draws per frame and step
+    # the flow noise of every tuning and evaluation draw multiplied by this: 1 is the policy's own training
+    # distribution; a prompt meant for a sampler run at ``--noise-scale S`` is tuned (and measured) at S, so it
+    # learns the velocity field on the flow inputs that sampler visits (at S = 0: the segment from the prior's
+    # mean to the action, where a prompt tuned at 1 has never been trained)
+    noise_scale: float = 1.0
     balance: str = "stage"  # "stage": (task, stage) groups drawn uniformly; "none": frames drawn uniformly
     log_base: bool = True  # also compute the base loss on every batch (same noise and time)
     eval_every: int = 0  # steps between evaluations with fixed draws (0: at the end only)
@@ -100,6 +106,8 @@ class TuneConfig:
                 raise InputError(f"TuneConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.lr <= 0:
             raise InputError(f"TuneConfig.lr must be > 0, got {self.lr}")
+        if not valid_noise_scale(self.noise_scale):
+            raise InputError(f"TuneConfig.noise_scale must be a finite number >= 0, got {self.noise_scale!r}")
         if self.prompt_bound < 0:
             raise InputError(f"TuneConfig.prompt_bound must be >= 0 (0: unbounded), got {self.prompt_bound}")
         if self.cache_dtype not in ("float32", "float16", "bfloat16"):
@@ -200,6 +208,7 @@ class FixedEval:
         draws: int,
         seed: int,
         cache: PrefixCache | None = None,
+        noise_scale: float = 1.0,
     ):
         rows = np.asarray(rows, dtype=np.int64)
         picks = []
@@ -224,7 +233,8 @@ class FixedEval:
         gen = torch.Generator().manual_seed(seed)
         # noise has the shape of the frames' action chunks, as in the tuning batches
         h, a = policy.action_horizon, frames.actions.shape[1]
-        self.noise = torch.randn((draws, len(self.idx), h, a), generator=gen)
+        # scaled after the draw, so evaluations at different scales see the same draws and times
+        self.noise = torch.randn((draws, len(self.idx), h, a), generator=gen) * noise_scale
         self.tau = policy.sample_time(draws * len(self.idx), gen).view(draws, len(self.idx)).cpu()  # type: ignore[attr-defined]
         self.base = self.frame_losses(None)
 
@@ -395,7 +405,7 @@ def tune_prompts(
     opt = torch.optim.AdamW(bank.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     meta = {
-        "tune_config_hash": config_hash(cfg),
+        "tune_config_hash": _tune_hash(cfg),
         "policy": policy.fingerprint(),
         "num_prompts": num_prompts,
         "index_hash": _hash(prompt_index),
@@ -418,10 +428,19 @@ def tune_prompts(
             cfg.eval_flow_samples,
             cfg.eval_seed,
             heldout_cache,
+            cfg.noise_scale,
         )
         if heldout is not None
         else FixedEval(
-            policy, frames, prompt_index, num_prompts, cfg.eval_frames, cfg.eval_flow_samples, cfg.eval_seed, cache
+            policy,
+            frames,
+            prompt_index,
+            num_prompts,
+            cfg.eval_frames,
+            cfg.eval_flow_samples,
+            cfg.eval_seed,
+            cache,
+            cfg.noise_scale,
         )
     )
     base_pp = ev.per_prompt(ev.base)
@@ -452,7 +471,7 @@ def tune_prompts(
         while step < cfg.steps:
             idx = sampler(cfg.batch_size, gen)
             b, inp, base = _prefix(policy, frames, idx, cache, device)
-            noise = torch.randn((k, *b["actions"].shape), generator=gen).to(device)
+            noise = (torch.randn((k, *b["actions"].shape), generator=gen) * cfg.noise_scale).to(device)
             tau = policy.sample_time(k * cfg.batch_size, gen).view(k, cfg.batch_size).to(device)  # type: ignore[attr-defined]
             rows = torch.from_numpy(prompt_index[idx]).to(device)
             acts, mask = b["actions"].to(device), b["action_mask"].to(device)
@@ -638,6 +657,7 @@ def stage_losses(
     frames_idx: np.ndarray,
     seed: int = 0,
     repeats: int = 4,
+    noise_scale: float = 1.0,
 ) -> float:
     """Mean flow-matching loss on ``frames_idx`` with fixed noise/time (``prompts=None``: the base prefix).
 
@@ -648,7 +668,7 @@ def stage_losses(
     device = policy.device
     frames_idx = np.asarray(frames_idx, dtype=np.int64)
     n = len(frames_idx)
-    noise = torch.randn((repeats, n, policy.action_horizon, frames.actions.shape[1]), generator=gen)
+    noise = torch.randn((repeats, n, policy.action_horizon, frames.actions.shape[1]), generator=gen) * noise_scale
     tau = policy.sample_time(repeats * n, gen).view(repeats, n).cpu()  # type: ignore[attr-defined]
     losses = []
     with torch.no_grad():
@@ -669,6 +689,15 @@ def stage_losses(
                 ).reshape(-1)
             )
     return float(torch.cat(losses).mean())
+
+
+def _tune_hash(cfg: TuneConfig) -> str:
+    """The config's hash as a resume check; ``noise_scale`` at its default leaves it out, so a run state written
+    before the setting existed still resumes."""
+    d = asdict(cfg)
+    if d.get("noise_scale") == 1.0:
+        del d["noise_scale"]
+    return config_hash(d)
 
 
 def tune_config_dict(cfg: TuneConfig) -> dict:

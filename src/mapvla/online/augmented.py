@@ -13,8 +13,6 @@ ensembling) and ``mapvla`` (the full method).
 
 from __future__ import annotations
 
-import math
-import numbers
 import time
 from dataclasses import dataclass
 
@@ -25,6 +23,7 @@ from mapvla.offline.library import MemoryLibrary
 from mapvla.online.ensemble import ensemble
 from mapvla.online.retrieval import DEFAULT_RETRIEVAL_FEATURES, Retriever, pad_window
 from mapvla.policies.base import PrefixEmbedding, VLAPolicy
+from mapvla.shared.checks import valid_noise_scale  # noqa: F401  (re-exported: the online settings use it)
 from mapvla.shared.features import StateFeatures
 from mapvla.shared.schema import Observation, TaskIdentity
 
@@ -51,12 +50,6 @@ FIRST_PASS = ("base", "prompted")
 # temperature of the policy, applied to every pass of every mode): 1 is the policy's own sampler; 0 starts
 # every sample at the prior's mean, so the chunk no longer depends on the draw. The draws themselves are
 # unchanged, so a scaled variant stays paired with the unscaled one (same generator sequence per episode).
-
-
-def valid_noise_scale(x) -> bool:
-    """Whether ``x`` can be a noise scale: a real number (not a bool), finite and >= 0. The one test behind
-    every check of the setting (the config, the evaluation's variants, the command line)."""
-    return not isinstance(x, bool) and isinstance(x, numbers.Real) and math.isfinite(x) and x >= 0
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,12 @@ import numpy as np
 from mapvla.shared.errors import InputError
 
 
+def valid_noise_scale(x) -> bool:
+    """Whether ``x`` can be a flow noise scale: a real number (not a bool), finite and >= 0. The one test behind
+    every check of the setting (prompt tuning, the online config, the evaluation's variants, the command line)."""
+    return not isinstance(x, bool) and isinstance(x, numbers.Real) and math.isfinite(x) and x >= 0
+
+
 def check_trajectory(x, where: str = "states", *, min_len: int = 1) -> np.ndarray:
     """Return ``x`` as a C-contiguous float64 ``(T, D)`` array; raise ``ValueError`` naming ``where`` when it
     is not 2-D, has fewer than ``min_len`` rows or no columns, or holds NaN/inf."""
