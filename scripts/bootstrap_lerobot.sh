@@ -58,6 +58,15 @@ if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && [ -x "$VENV/bin/python"
   echo "[mapvla] $VENV is up to date" >&2
 else
   start=$(date +%s)
+  # torch from the package index is a CUDA build (with its nvidia-* wheels, ~6.5 GB installed, more while pip
+  # unpacks): refuse up front, naming the folder, rather than fail with ENOSPC minutes into pip
+  need_gb="${MAPVLA_LEROBOT_MIN_FREE_GB:-10}"
+  probe="$VENV"; while [ ! -d "$probe" ]; do probe="$(dirname "$probe")"; done
+  free_gb=$(( $(df -Pk "$probe" | awk 'NR==2 {print $4}') / 1048576 ))
+  if [ ! -f "$stamp" ] && [ "$free_gb" -lt "$need_gb" ]; then
+    echo "[mapvla] $free_gb GiB free on the disk of $probe; the LeRobot environment ($VENV) needs about $need_gb GiB: free space, or set MAPVLA_LEROBOT_VENV to another disk (MAPVLA_LEROBOT_MIN_FREE_GB overrides the check)" >&2
+    exit 1
+  fi
   if [ ! -x "$VENV/bin/python" ]; then
     echo "[mapvla] creating $VENV with $PY" >&2
     "$PY" -m venv "$VENV"
