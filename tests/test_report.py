@@ -249,7 +249,8 @@ def test_tagged_stage_prompts_are_paired_with_base_stage_and_their_own_full_meth
 
 def test_a_scaled_sampler_is_its_own_family_paired_with_its_base_and_its_unscaled_self(tmp_path):
     """``NAME+ns0`` variants: their section pairs each with ``base+ns0``, the rungs with each other and each with
-    the same variant at the policy's own sampler; they are not read as tagged prompts or ensemble options."""
+    the same variant at the policy's own sampler, a tagged variant with its mode's plain one at that scale; they
+    are not read as tagged prompts or ensemble options."""
     eps = _episodes()
     base = [e for e in eps if e["variant"] == "base"]
     wins = {"base+ns0": 7, "stage+ns0": 8, "mapvla+ns0": 9, "mapvla+T1+ns0": 6}
@@ -260,8 +261,9 @@ def test_a_scaled_sampler_is_its_own_family_paired_with_its_base_and_its_unscale
     ns = data["paired_noise_scale"]["0"]
     assert set(ns) == {
         "stage+ns0 vs base+ns0", "mapvla+ns0 vs base+ns0", "mapvla+T1+ns0 vs base+ns0", "mapvla+ns0 vs stage+ns0",
-        "base+ns0 vs base", "stage+ns0 vs stage", "mapvla+ns0 vs mapvla",
+        "mapvla+T1+ns0 vs mapvla+ns0", "base+ns0 vs base", "stage+ns0 vs stage", "mapvla+ns0 vs mapvla",
     }  # fmt: skip
+    assert ns["mapvla+T1+ns0 vs mapvla+ns0"]["difference"] == pytest.approx(-0.3)  # 6/10 vs 9/10
     assert ns["stage+ns0 vs base+ns0"]["difference"] == pytest.approx(0.1)  # 8/10 vs 7/10 per task
     assert ns["base+ns0 vs base"]["difference"] == pytest.approx(0.2)  # 7/10 vs 5/10
     assert ns["mapvla+ns0 vs mapvla"]["difference"] == pytest.approx(0.1)  # 9/10 vs 8/10

@@ -280,12 +280,19 @@ def noise_scale_families(sec: Section) -> dict[str, list[str]]:
 
 def noise_scale_pairs(variants: list[str], cells) -> list[tuple[str, str]]:
     """The comparisons of one scale's family: every variant against that scale's base, each ablation rung
-    against the one below it (of those present), and every variant against itself at the policy's own sampler
-    (the name without ``+nsS``) where that ran too."""
+    against the one below it (of those present), every option or tag of a mode against that mode's plain
+    variant at the same scale (``stage+TAG+nsS`` against ``stage+nsS``: another library at the same sampler),
+    and every variant against itself at the policy's own sampler (the name without ``+nsS``) where that ran too."""
     scaled_base = next((v for v in variants if v.split("+", 1)[0] == "base"), None)
     pairs = [(scaled_base, v) for v in variants if scaled_base and v != scaled_base]
     rungs = [v for v in variants if v.split("+", 1)[0] in ABLATION and v.count("+") == 1]
     pairs += [(a, b) for a, b in zip(rungs, rungs[1:], strict=False) if (a, b) not in pairs]
+    plain = {v.split("+", 1)[0]: v for v in rungs}
+    pairs += [
+        (u, v)
+        for v in variants
+        if v.count("+") > 1 and (u := plain.get(v.split("+", 1)[0])) is not None and (u, v) not in pairs
+    ]
     pairs += [(u, v) for v in variants if (u := _NOISE_SCALE.sub("", v)) in cells]
     return pairs
 
