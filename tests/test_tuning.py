@@ -305,9 +305,81 @@ def test_resume_check_of_a_default_config_is_unchanged_by_the_noise_scale_settin
     from mapvla.policies.base import config_hash
 
     d = asdict(TuneConfig())
-    del d["noise_scale"]
+    del d["noise_scale"], d["objective"]
     assert _tune_hash(TuneConfig()) == config_hash(d)
     assert _tune_hash(TuneConfig(noise_scale=0.0)) != _tune_hash(TuneConfig())
+    assert _tune_hash(TuneConfig(objective="chunk")) != _tune_hash(TuneConfig())
+
+
+def test_sampled_chunk_loss_is_the_error_of_the_sampler_output(policy, tiny_frames):
+    """Brute force: the policy's own (no-grad) sampler from each draw, normalised, against the demo chunk."""
+    freeze(policy)
+    idx = np.arange(0, 40, 5)
+    b = tiny_frames.batch(idx, policy.action_horizon)
+    b["action_mask"][0, -3:] = False  # a padded tail is left out of the mean
+    inp = policy.prepare_arrays(b["images"], b["states"], b["instructions"])
+    gen = torch.Generator().manual_seed(2)
+    noise = torch.randn((2, len(idx), *b["actions"].shape[1:]), generator=gen) * 0.5
+    with torch.no_grad():
+        pre = policy.embed_prefix(inp)
+        got = policy.sampled_chunk_loss_multi(pre, inp, b["actions"], noise, b["action_mask"])
+    norm = policy.action_norm.normalize
+    for k in range(2):
+        chunk = policy.sample_actions(pre, inp, noise[k])
+        err = (norm(chunk) - norm(b["actions"])).pow(2).mean(-1)
+        m = b["action_mask"].float()
+        torch.testing.assert_close(got[k], (err * m).sum(-1) / m.sum(-1), rtol=1e-4, atol=1e-5)
+    # the gradient reaches the prompt through every Euler step, and only the prompt
+    bank = SoftPromptBank(1, policy.prefix_shape)
+    loss = policy.sampled_chunk_loss_multi(
+        pre.add(bank(torch.zeros(len(idx), dtype=torch.long))), inp, b["actions"], noise[:1]
+    ).mean()
+    loss.backward()
+    assert bank.prompts.grad is not None and bank.prompts.grad.abs().sum() > 0
+    assert all(p.grad is None for p in policy.parameters())
+
+
+def test_a_prompt_tuned_on_the_sampled_chunk_lowers_that_chunk_error(policy, tiny_frames):
+    frames = shifted_frames(tiny_frames, stage=1, shift=0.8)
+    lay = PromptLayout("stage", (2, 2))
+    index = lay.index(frames.task, frames.stages)
+    stage1 = np.flatnonzero(frames.stages == 1)
+    kw = dict(noise_scale=0.0, objective="chunk")
+    base = stage_losses(policy, frames, index, None, stage1, repeats=1, **kw)
+    cfg = TuneConfig(steps=60, batch_size=16, lr=2e-2, warmup_steps=5, flow_samples=1, eval_flow_samples=1, **kw)
+    res = tune_prompts(policy, frames, index, lay.num_prompts, cfg, progress=False)
+    tuned = stage_losses(policy, frames, index, res.prompts, stage1, repeats=1, **kw)
+    assert tuned < 0.8 * base, (base, tuned)
+    # the tuning's own evaluation used the same objective and scale (and not the flow loss)
+    from mapvla.offline.tuning import FixedEval, _eval_record
+
+    def logged_base(objective):
+        ev = FixedEval(policy, frames, index, lay.num_prompts, cfg.eval_frames, 1, cfg.eval_seed, None, 0.0, objective)
+        pp = ev.per_prompt(ev.base)
+        return _eval_record(0, pp, pp, ev)["base_loss"]
+
+    assert res.eval_log[0]["base_loss"] == pytest.approx(logged_base("chunk"), rel=1e-5)
+    assert res.eval_log[0]["base_loss"] != pytest.approx(logged_base("flow"), rel=1e-2)
+
+
+def test_the_chunk_objective_needs_a_policy_that_offers_it(policy, tiny_frames):
+    class NoChunk:
+        def __getattr__(self, name):
+            if name == "sampled_chunk_loss_multi":
+                raise AttributeError(name)
+            return getattr(policy, name)
+
+    with pytest.raises(ValueError, match="objective='chunk' needs a policy with sampled_chunk_loss_multi"):
+        tune_prompts(
+            NoChunk(),
+            tiny_frames,
+            np.zeros(len(tiny_frames), dtype=np.int64),
+            1,
+            TuneConfig(objective="chunk"),
+            progress=False,
+        )
+    with pytest.raises(ValueError, match="TuneConfig.objective is 'sample'"):
+        TuneConfig(objective="sample")
 
 
 def test_build_writes_tuning_report_with_heldout(policy, tmp_path):

@@ -55,6 +55,11 @@ from mapvla.shared.errors import InputError
 from mapvla.shared.train_state import check_meta, has_run_state, load_run_state, save_run_state
 
 BALANCE = ("stage", "none")
+# what a prompt is tuned on: "flow", the policy's own flow-matching loss (the paper's Eq. 3), or "chunk", the
+# squared error of the chunk the sampler returns (its Euler steps kept differentiable; a policy offers it with
+# ``sampled_chunk_loss_multi``). At noise scale 0 the flow loss is degenerate for tau > 0 (x_tau = tau * A
+# reveals the target), so only "chunk" measures what the deterministic sampler does.
+OBJECTIVES = ("flow", "chunk")
 SELECT = ("last", "heldout")
 STATE_NAME = "tune_state"
 
@@ -79,6 +84,7 @@ class TuneConfig:
     # learns the velocity field on the flow inputs that sampler visits (at S = 0: the segment from the prior's
     # mean to the action, where a prompt tuned at 1 has never been trained)
     noise_scale: float = 1.0
+    objective: str = "flow"  # "flow" (the paper) or "chunk" (see OBJECTIVES)
     balance: str = "stage"  # "stage": (task, stage) groups drawn uniformly; "none": frames drawn uniformly
     log_base: bool = True  # also compute the base loss on every batch (same noise and time)
     eval_every: int = 0  # steps between evaluations with fixed draws (0: at the end only)
@@ -96,6 +102,8 @@ class TuneConfig:
     def __post_init__(self) -> None:
         if self.balance not in BALANCE:
             raise InputError(f"TuneConfig.balance is {self.balance!r}; choose one of {BALANCE}")
+        if self.objective not in OBJECTIVES:
+            raise InputError(f"TuneConfig.objective is {self.objective!r}; choose one of {OBJECTIVES}")
         if self.select not in SELECT:
             raise InputError(f"TuneConfig.select is {self.select!r}; choose one of {SELECT}")
         for name in ("steps", "batch_size", "flow_samples", "eval_frames", "eval_flow_samples", "log_every"):
@@ -174,8 +182,12 @@ def losses_k(
     noise: torch.Tensor,
     tau: torch.Tensor,
     mask: torch.Tensor | None,
+    objective: str = "flow",
 ) -> torch.Tensor:
-    """Per-sample losses (K, B) for ``K`` draws ``noise`` (K, B, H, A) and ``tau`` (K, B)."""
+    """Per-sample losses (K, B) for ``K`` draws ``noise`` (K, B, H, A) and ``tau`` (K, B) (``objective="chunk"``:
+    the sampled chunk's error from each draw; ``tau`` unused)."""
+    if objective == "chunk":
+        return policy.sampled_chunk_loss_multi(prefix, inp, actions, noise, mask)  # type: ignore[attr-defined]
     multi = getattr(policy, "flow_matching_loss_multi", None)
     if multi is not None:
         return multi(prefix, inp, actions, noise, tau, mask)
@@ -209,6 +221,7 @@ class FixedEval:
         seed: int,
         cache: PrefixCache | None = None,
         noise_scale: float = 1.0,
+        objective: str = "flow",
     ):
         rows = np.asarray(rows, dtype=np.int64)
         picks = []
@@ -218,7 +231,7 @@ class FixedEval:
                 picks.append(
                     own[np.unique(np.linspace(0, len(own) - 1, min(len(own), per_prompt)).round().astype(int))]
                 )
-        self.policy, self.frames, self.cache = policy, frames, cache
+        self.policy, self.frames, self.cache, self.objective = policy, frames, cache, objective
         self.idx = np.concatenate(picks) if picks else np.zeros(0, dtype=np.int64)
         self.rows = rows[self.idx]
         # two folds of whole episodes, alternating within each task (the first and second held-out demo of a
@@ -256,6 +269,7 @@ class FixedEval:
                 self.noise[:, s : s + len(sel)].to(dev),
                 self.tau[:, s : s + len(sel)].to(dev),
                 b["action_mask"].to(dev),
+                self.objective,
             )
             out.append(loss.mean(0).cpu().numpy())
         return np.concatenate(out) if out else np.zeros(0)
@@ -397,6 +411,11 @@ def tune_prompts(
             raise InputError(f"heldout_index values must lie in 0..{num_prompts - 1}")
     elif cfg.select == "heldout":
         raise InputError("TuneConfig.select='heldout' needs held-out frames (tune_prompts(..., heldout=...))")
+    if cfg.objective == "chunk" and not callable(getattr(policy, "sampled_chunk_loss_multi", None)):
+        raise InputError(
+            f"TuneConfig.objective='chunk' needs a policy with sampled_chunk_loss_multi; {type(policy).__name__} "
+            "has none (use objective='flow')"
+        )
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     freeze(policy)
@@ -429,6 +448,7 @@ def tune_prompts(
             cfg.eval_seed,
             heldout_cache,
             cfg.noise_scale,
+            cfg.objective,
         )
         if heldout is not None
         else FixedEval(
@@ -441,6 +461,7 @@ def tune_prompts(
             cfg.eval_seed,
             cache,
             cfg.noise_scale,
+            cfg.objective,
         )
     )
     base_pp = ev.per_prompt(ev.base)
@@ -475,10 +496,10 @@ def tune_prompts(
             tau = policy.sample_time(k * cfg.batch_size, gen).view(k, cfg.batch_size).to(device)  # type: ignore[attr-defined]
             rows = torch.from_numpy(prompt_index[idx]).to(device)
             acts, mask = b["actions"].to(device), b["action_mask"].to(device)
-            loss = losses_k(policy, base.add(bank(rows)), inp, acts, noise, tau, mask).mean()
+            loss = losses_k(policy, base.add(bank(rows)), inp, acts, noise, tau, mask, cfg.objective).mean()
             if cfg.log_base:
                 with torch.no_grad():
-                    window_base.append(float(losses_k(policy, base, inp, acts, noise, tau, mask).mean()))
+                    window_base.append(float(losses_k(policy, base, inp, acts, noise, tau, mask, cfg.objective).mean()))
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * min(1.0, (step + 1) / max(1, cfg.warmup_steps))
             opt.zero_grad(set_to_none=True)
@@ -658,6 +679,7 @@ def stage_losses(
     seed: int = 0,
     repeats: int = 4,
     noise_scale: float = 1.0,
+    objective: str = "flow",
 ) -> float:
     """Mean flow-matching loss on ``frames_idx`` with fixed noise/time (``prompts=None``: the base prefix).
 
@@ -686,17 +708,19 @@ def stage_losses(
                     noise[:, s : s + len(idx)].to(device),
                     tau[:, s : s + len(idx)].to(device),
                     b["action_mask"].to(device),
+                    objective,
                 ).reshape(-1)
             )
     return float(torch.cat(losses).mean())
 
 
 def _tune_hash(cfg: TuneConfig) -> str:
-    """The config's hash as a resume check; ``noise_scale`` at its default leaves it out, so a run state written
-    before the setting existed still resumes."""
+    """The config's hash as a resume check; ``noise_scale`` and ``objective`` at their defaults are left out, so a
+    run state written before those settings existed still resumes."""
     d = asdict(cfg)
-    if d.get("noise_scale") == 1.0:
-        del d["noise_scale"]
+    for k, default in (("noise_scale", 1.0), ("objective", "flow")):
+        if d.get(k) == default:
+            del d[k]
     return config_hash(d)
 
 

@@ -319,14 +319,45 @@ class Pi0TinyPolicy(nn.Module):
         self, prefix: PrefixEmbedding, inp: PolicyInput, noise: torch.Tensor, num_steps: int | None = None
     ) -> torch.Tensor:
         """Euler-integrate from ``noise`` (B, H, A) at tau = 0 to tau = 1; returns raw-unit actions."""
-        n = num_steps or self.config.num_inference_steps
         cache = self.prefix_cache(prefix)
+        return self.action_norm.unnormalize(self._euler(cache, prefix.mask, inp.state, noise, num_steps))
+
+    def _euler(self, cache, prefix_mask, state, noise, num_steps: int | None) -> torch.Tensor:
+        """The sampler's integration in normalised units (differentiable; ``sample_actions`` runs it without
+        gradients)."""
+        n = num_steps or self.config.num_inference_steps
         x = noise.clone()
         dt = 1.0 / n
         for i in range(n):
             tau = torch.full((x.shape[0],), i * dt, device=x.device)
-            x = x - dt * self.denoise(cache, prefix.mask, inp.state, x, tau)
-        return self.action_norm.unnormalize(x)
+            x = x - dt * self.denoise(cache, prefix_mask, state, x, tau)
+        return x
+
+    def sampled_chunk_loss_multi(
+        self,
+        prefix: PrefixEmbedding,
+        inp: PolicyInput,
+        actions: torch.Tensor,
+        noise: torch.Tensor,
+        action_mask: torch.Tensor | None = None,
+        num_steps: int | None = None,
+    ) -> torch.Tensor:
+        """(K, B): mean over valid (H, A) of the squared error, in normalised units, between the chunk the
+        sampler returns from each of ``K`` draws ``noise`` (K, B, H, A) and ``actions`` (B, H, A, raw units).
+
+        The sampler's own Euler steps, kept differentiable, so a prompt can be tuned for the chunk it makes
+        (prompt tuning's ``objective="chunk"``); at zero noise this is the deterministic sampler's error."""
+        k, b = noise.shape[:2]
+        cache = [(kk.repeat(k, 1, 1, 1), vv.repeat(k, 1, 1, 1)) for kk, vv in self.prefix_cache(prefix)]
+        x = self._euler(
+            cache, prefix.mask.repeat(k, 1), inp.state.repeat(k, 1), noise.reshape(k * b, *noise.shape[2:]), num_steps
+        )
+        a = self.action_norm.normalize(actions).repeat(k, 1, 1)
+        err = (x - a).pow(2).mean(-1)
+        if action_mask is None:
+            return err.mean(-1).view(k, b)
+        m = action_mask.to(err.dtype).repeat(k, 1)
+        return ((err * m).sum(-1) / m.sum(-1).clamp_min(1.0)).view(k, b)
 
     # ------------------------------------------------------------------ helpers
     def sample_time(self, batch: int, generator: torch.Generator | None = None) -> torch.Tensor:
