@@ -417,3 +417,57 @@ def test_build_writes_tuning_report_with_heldout(policy, tmp_path):
     assert len({log[g]["log"][0]["base_loss"] for g in log}) == 3
     with pytest.raises(ValueError, match="both memory and held-out"):
         build_memory(policy, eps, tmp_path / "x", cfg, progress=False, heldout=eps[:1])
+
+
+def test_coarser_init_starts_each_prompt_at_its_parent():
+    from mapvla.offline.build import coarser_init
+
+    u = torch.randn(1, 3, 2)
+    t = torch.randn(2, 3, 2)
+    assert coarser_init("universal", {}, [2, 3]) is None
+    assert coarser_init("task", {}, [2, 3]) is None
+    assert torch.equal(coarser_init("task", {"universal": u}, [2, 3]), u.expand(2, 3, 2))
+    st = coarser_init("stage", {"universal": u, "task": t}, [2, 3])
+    assert st.shape == (5, 3, 2)
+    assert all(torch.equal(st[r], t[0]) for r in (0, 1)) and all(torch.equal(st[r], t[1]) for r in (2, 3, 4))
+    assert torch.equal(coarser_init("stage", {"universal": u}, [2, 3]), u.expand(5, 3, 2))
+
+
+def test_tuning_from_an_init_starts_there_and_logs_it_at_step_zero(policy, tiny_frames):
+    from mapvla.offline.tuning import FixedEval
+
+    index = np.zeros(len(tiny_frames), dtype=np.int64)
+    init = 0.05 * torch.randn(1, *policy.prefix_shape, generator=torch.Generator().manual_seed(0))
+    cfg = TuneConfig(steps=2, batch_size=4, warmup_steps=1, lr=1e-9)
+    res = tune_prompts(policy, tiny_frames, index, 1, cfg, progress=False, init=init)
+    torch.testing.assert_close(res.prompts, init, atol=1e-6, rtol=0)  # a vanishing step: still at the init
+    ev = FixedEval(policy, tiny_frames, index, 1, cfg.eval_frames, cfg.eval_flow_samples, cfg.eval_seed)
+    start = ev.per_prompt(ev.frame_losses(init))[0]
+    assert res.eval_log[0]["loss"] == pytest.approx(start, rel=1e-5)
+    assert res.eval_log[0]["base_loss"] == pytest.approx(ev.per_prompt(ev.base)[0], rel=1e-5)
+    assert res.eval_log[0]["loss"] != pytest.approx(res.eval_log[0]["base_loss"], rel=1e-4)
+    with pytest.raises(ValueError, match=r"init prompts have shape \(2, "):
+        tune_prompts(policy, tiny_frames, index, 1, cfg, progress=False, init=torch.zeros(2, *policy.prefix_shape))
+
+
+def test_build_coarse_to_fine_chains_the_granularities(policy, tmp_path):
+    import json
+
+    from conftest import synthetic_episodes
+    from mapvla.offline.build import MemoryConfig, build_memory
+    from mapvla.offline.library import MemoryLibrary
+
+    eps = synthetic_episodes(n_episodes=4)
+    tune = TuneConfig(steps=3, batch_size=8, warmup_steps=1)
+    lib = build_memory(
+        policy, eps, tmp_path, MemoryConfig(epsilon=0.05, window=4, tune=tune, prompt_init="coarser"), progress=False
+    )
+    lib = MemoryLibrary.load(tmp_path)
+    log = json.loads((tmp_path / "tuning_log.json").read_text())
+    # task prompts start at the universal one: their step-0 evaluation is the universal prompt's loss, not the base
+    assert log["task"]["eval_log"][0]["loss"] != pytest.approx(log["task"]["eval_log"][0]["base_loss"], rel=1e-6)
+    assert log["universal"]["eval_log"][0]["loss"] == log["universal"]["eval_log"][0]["base_loss"]
+    assert json.loads((tmp_path / "library.json").read_text())["settings"]["prompt_init"] == "coarser"
+    assert set(lib.prompts) == {"stage", "task", "universal"}
+    with pytest.raises(ValueError, match="MemoryConfig.prompt_init is 'parent'"):
+        MemoryConfig(prompt_init="parent")

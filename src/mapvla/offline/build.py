@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from mapvla.data.episode import Episode
 from mapvla.data.frames import FrameSet
@@ -36,6 +37,8 @@ from mapvla.shared.errors import InputError
 from mapvla.shared.features import DEFAULT_RETRIEVAL_FEATURES, DEFAULT_SEGMENTATION_FEATURES, StateFeatures
 from mapvla.shared.io import write_json
 
+PROMPT_INIT = ("zero", "coarser")
+
 
 @dataclass(frozen=True)
 class MemoryConfig:
@@ -48,11 +51,17 @@ class MemoryConfig:
     window: int = 10
     granularities: tuple[str, ...] = ("stage", "task", "universal")
     tune: TuneConfig = field(default_factory=TuneConfig)
+    # where the prompts start: "zero" (each granularity from the base policy, the paper) or "coarser" (the
+    # granularities tuned coarse to fine, a task prompt starting at the universal one and a stage prompt at its
+    # task's, so a stage, with its few frames, only learns what its task's prompt has not)
+    prompt_init: str = "zero"
 
     def __post_init__(self) -> None:
         bad = [g for g in self.granularities if g not in GRANULARITIES]
         if bad:
             raise ValueError(f"unknown prompt granularities {bad}; choose from {GRANULARITIES}")
+        if self.prompt_init not in PROMPT_INIT:
+            raise ValueError(f"MemoryConfig.prompt_init is {self.prompt_init!r}; choose one of {PROMPT_INIT}")
         if self.epsilon <= 0:
             raise ValueError(f"epsilon must be > 0, got {self.epsilon}")
         if self.window < 1:
@@ -116,6 +125,21 @@ def segment_tasks(episodes: Sequence[Episode], config: MemoryConfig) -> list[Tas
             )
         )
     return tasks
+
+
+def coarser_init(granularity: str, tuned: dict, stages_per_task) -> torch.Tensor | None:
+    """The start of ``granularity``'s prompts from the nearest coarser granularity already in ``tuned``: every
+    task prompt at the universal one; every stage prompt at its task's prompt (or the universal one). None where
+    there is nothing coarser (the universal prompt, or no coarser granularity requested)."""
+    counts = [int(k) for k in stages_per_task]
+    if granularity == "task" and "universal" in tuned:
+        return tuned["universal"].expand(len(counts), -1, -1).clone()
+    if granularity == "stage":
+        if "task" in tuned:
+            return tuned["task"].repeat_interleave(torch.tensor(counts), dim=0).clone()
+        if "universal" in tuned:
+            return tuned["universal"].expand(sum(counts), -1, -1).clone()
+    return None
 
 
 def granularity_seed(seed: int, granularity: str) -> int:
@@ -257,9 +281,13 @@ def build_memory(
         if config.tune.cache_prefix and ho_frames is not None
         else None
     )
-    for g in config.granularities:
+    order = list(config.granularities)
+    if config.prompt_init == "coarser":  # coarse to fine, so each starts at the one above it
+        order.sort(key=GRANULARITIES.index)
+    for g in order:
         lay = PromptLayout(g, stages_per_task)
         tcfg = replace(config.tune, seed=granularity_seed(config.tune.seed, g))
+        init = coarser_init(g, prompts, stages_per_task) if config.prompt_init == "coarser" else None
         res = tune_prompts(
             policy,
             frames,
@@ -274,6 +302,7 @@ def build_memory(
             heldout=ho_frames,
             heldout_index=None if ho_frames is None else lay.index(ts.heldout_task, ts.heldout_stage),
             heldout_cache=ho_cache,
+            init=init,
         )
         prompts[g] = res.prompts
         tune_log[g] = {
@@ -292,6 +321,7 @@ def build_memory(
         "segmentation_features": config.segmentation_features.to_dict(),
         "retrieval_features": config.retrieval_features.to_dict(),
         "window": config.window,
+        "prompt_init": config.prompt_init,
         "horizon": policy.action_horizon,
         "state_layout": "eef_pos(3) axis_angle(3) gripper_qpos(2)",
         "tune": asdict(config.tune),

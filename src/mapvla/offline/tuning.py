@@ -382,8 +382,14 @@ def tune_prompts(
     heldout: FrameSet | None = None,
     heldout_index: np.ndarray | None = None,
     heldout_cache: PrefixCache | None = None,
+    init: torch.Tensor | None = None,
 ) -> TuneResult:
     """Tune ``num_prompts`` soft prompts; frame ``n`` trains prompt ``prompt_index[n]``.
+
+    ``init`` (num_prompts, m, d), when given, is where the prompts start instead of zero (a coarser
+    granularity's prompts, :class:`~mapvla.offline.build.MemoryConfig` ``prompt_init="coarser"``); it is then the
+    step-0 candidate of ``select="heldout"`` and the step-0 row of the evaluation log (the base loss stays the
+    zero prompt's).
 
     ``groups`` (one integer per frame; default ``prompt_index``) are what ``balance="stage"`` balances
     batches over: pass the (task, stage) group of every frame. ``heldout`` frames with their prompt rows
@@ -421,6 +427,14 @@ def tune_prompts(
     freeze(policy)
     device = policy.device
     bank = SoftPromptBank(num_prompts, policy.prefix_shape, cfg.init_std, cfg.seed).to(device)
+    if init is not None:
+        init = torch.as_tensor(init, dtype=torch.float32)
+        if tuple(init.shape) != tuple(bank.prompts.shape):
+            raise InputError(f"init prompts have shape {tuple(init.shape)}, expected {tuple(bank.prompts.shape)}")
+        if not torch.isfinite(init).all():
+            raise InputError("init prompts hold non-finite values")
+        with torch.no_grad():
+            bank.prompts.copy_(init.to(device))
     opt = torch.optim.AdamW(bank.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     meta = {
@@ -432,6 +446,8 @@ def tune_prompts(
         "heldout_hash": _hash(heldout_index),
         "frames": len(frames),
     }
+    if init is not None:  # only when given, so a run state written before the option existed still resumes
+        meta["init_hash"] = _hash(init.cpu().numpy())
     if cfg.cache_prefix and cache is None:
         cache = PrefixCache(policy, frames, dtype=cfg.cache_dtype, progress=progress)
     if heldout is not None and cfg.cache_prefix and heldout_cache is None:
@@ -468,17 +484,27 @@ def tune_prompts(
     base_norms = token_norms(cache, policy, frames)
     bound = torch.from_numpy(cfg.prompt_bound * base_norms).float().to(device) if cfg.prompt_bound > 0 else None
 
+    if bound is not None and init is not None:
+        _project(bank, bound)
+
     step, log, eval_log = 0, [], []
-    # the step-0 candidate of every prompt is the zero prompt: the base policy, whose loss is base_pp
-    best = torch.zeros_like(bank.prompts.detach())
-    best_loss, best_step = base_pp.copy(), np.zeros(num_prompts, dtype=np.int64)
+    # the step-0 candidate of every prompt is where it starts: the zero prompt (the base policy, whose loss is
+    # base_pp) or the given init
+    best = bank.prompts.detach().clone()
     # per-frame evaluation losses at every evaluated step (row 0: the base), for the cross-fitted estimate
     history: list[np.ndarray] | None = [ev.base.astype(np.float32)]
+    if init is None:
+        start_pp = base_pp
+    else:
+        start_frames = ev.frame_losses(best)
+        start_pp = ev.per_prompt(start_frames)
+        history.append(start_frames.astype(np.float32))
+    best_loss, best_step = start_pp.copy(), np.zeros(num_prompts, dtype=np.int64)
     state = Path(out_dir) if out_dir is not None else None
     if state is not None and resume and has_run_state(state, STATE_NAME):
         step, log, eval_log, best, best_loss, best_step, history = _load(state, bank, opt, gen, meta)
     else:
-        eval_log.append(_eval_record(0, base_pp, base_pp, ev))
+        eval_log.append(_eval_record(0, start_pp, base_pp, ev))
 
     sampler = _Sampler(
         len(frames), (groups if groups is not None else prompt_index) if cfg.balance == "stage" else None
