@@ -256,13 +256,17 @@ def test_a_scaled_sampler_is_its_own_family_paired_with_its_base_and_its_unscale
     wins = {"base+ns0": 7, "stage+ns0": 8, "mapvla+ns0": 9, "mapvla+T1+ns0": 6}
     for v, w in wins.items():
         eps += [{**e, "variant": v, "success": e["trial"] < w} for e in base]
+    # a member stopped early (half the units) does not shrink the other rows of the family's table
+    eps += [{**e, "variant": "task+ns0", "success": True} for e in base if e["trial"] < 5]
     _write(tmp_path / "main", eps)
     data = write_report(tmp_path / "report", {"main": tmp_path / "main"}, "pytest")
     ns = data["paired_noise_scale"]["0"]
     assert set(ns) == {
         "stage+ns0 vs base+ns0", "mapvla+ns0 vs base+ns0", "mapvla+T1+ns0 vs base+ns0", "mapvla+ns0 vs stage+ns0",
         "mapvla+T1+ns0 vs mapvla+ns0", "base+ns0 vs base", "stage+ns0 vs stage", "mapvla+ns0 vs mapvla",
+        "task+ns0 vs base+ns0", "stage+ns0 vs task+ns0", "task+ns0 vs task",
     }  # fmt: skip
+    assert ns["task+ns0 vs base+ns0"]["pairs"] == 10
     assert ns["mapvla+T1+ns0 vs mapvla+ns0"]["difference"] == pytest.approx(-0.3)  # 6/10 vs 9/10
     assert ns["stage+ns0 vs base+ns0"]["difference"] == pytest.approx(0.1)  # 8/10 vs 7/10 per task
     assert ns["base+ns0 vs base"]["difference"] == pytest.approx(0.2)  # 7/10 vs 5/10
@@ -271,6 +275,7 @@ def test_a_scaled_sampler_is_its_own_family_paired_with_its_base_and_its_unscale
     assert not any("ns0" in k for k in data.get("paired_ensemble_options", {}))
     md = (tmp_path / "report" / "report.md").read_text()
     assert "### A scaled sampler: initial flow noise x 0" in md and "| base+ns0 | 70.0% (14/20)" in md
+    assert "| task+ns0 | 100.0% (10/10)" in md
 
 
 def test_perturbation_table_says_which_cameras_each_perturbation_changes(tmp_path):

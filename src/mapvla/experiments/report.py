@@ -1094,8 +1094,17 @@ def write_report(
                 "itself at the policy's own sampler, on the same (task, init state, seed):",
                 "",
             ]
-            fam_sec = common_units(sec, fam)
-            md += [_protocol_line(fam_sec), "", summary_table(fam_sec, fam, ABLATION_LABELS), ""]
+            # each row over its own episodes: members stopped early (a few pairs) would otherwise shrink every
+            # row to the units all of them ran; the paired rows below use the units each pair shares
+            md += [
+                _protocol_line(sec),
+                "",
+                "Each row over the episodes that variant ran (the last column); the paired rows below use the "
+                "units both arms of a pair ran.",
+                "",
+                summary_table(sec, fam, ABLATION_LABELS),
+                "",
+            ]
             pairs = noise_scale_pairs(fam, sec.cells)
             ns_md, ns = paired_rows(sec, pairs)
             if ns_md:
