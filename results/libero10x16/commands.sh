@@ -259,6 +259,40 @@ mapvla report --main results/libero10x16/lr3e-4/eval-b --library artifacts/memor
 mapvla evaluate $L10 --modes task --protocol.first_trial 0
 python scripts/pool_blocks.py results/libero10x16/lr3e-4/eval-b --pairs base:task universal:task task:stage \
   --markdown results/libero10x16/lr3e-4/task_rung_b.md --json results/libero10x16/lr3e-4/task_rung_b.json
+# 2026-12-24, 09:10-11:06 UTC (the same family-26 EPYC, 2 workers / 2 threads, nice 5 for rollouts): the last
+# 8 task-prompt episodes of init 0-9 (09:10-09:12), then prompts tuned for the S = 0 sampler, replayed open loop
+# on the held-out demos and rolled out beside eval-b's base+ns0
+mapvla evaluate $L10 --modes task --protocol.first_trial 0
+T="--policy artifacts/pi0tiny-libero10x16/checkpoint --data runs/data/libero10 --holdout-per-task 2
+  --memory.tune.steps 500 --memory.tune.select last --memory.tune.lr 3e-4 --memory.tune.eval_every 100
+  --memory.tune.noise_scale 0"
+mapvla build-memory $T --memory.tune.num_threads 2 --out runs/l10/memory-3e4-ns0                      # 8.8 min
+mapvla build-memory $T --memory.tune.num_threads 2 --memory.tune.objective chunk \
+  --memory.tune.flow_samples 1 --memory.tune.eval_flow_samples 1 --out runs/l10/memory-3e4-chunk0      # 15.2 min
+mapvla build-memory $T --memory.tune.num_threads 1 --memory.tune.objective chunk --memory.prompt_init coarser \
+  --memory.tune.flow_samples 1 --memory.tune.eval_flow_samples 1 --out runs/l10/memory-3e4-c2f-chunk0  # 22.5 min
+# committed as artifacts/memory-libero10x16-c2f-chunk0 (without tuning/); tuning reports in noise_scale/{tuned0,chunk0,c2f0}/
+for n in ns0:tuned0 chunk0:chunk0 c2f-chunk0:c2f0; do   # 1.5-2.5 min each
+  mapvla diagnose --library runs/l10/memory-3e4-${n%%:*} --policy artifacts/pi0tiny-libero10x16/checkpoint \
+    --data runs/data/libero10 --episodes $H --chunk-choice --noise-scale 0 \
+    --out results/libero10x16/lr3e-4/noise_scale/${n##*:}/chunk_choice_ns0.json
+done
+E="--policy artifacts/pi0tiny-libero10x16/checkpoint --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.trials 10
+  --protocol.seeds 7 --workers 2 --out runs/l10/eval/lr3e4-b --noise-scale 0 --protocol.first_trial 10"
+mapvla evaluate $E --library runs/l10/memory-3e4-ns0 --modes stage mapvla --tag tuned0   # stopped after 4 episodes
+mapvla evaluate $E --library runs/l10/memory-3e4-chunk0 --modes universal --tag chunk0   # 09:43-10:14
+mapvla evaluate $E --library runs/l10/memory-3e4-c2f-chunk0 --modes task stage mapvla --tag c2f0   # 10:14-11:06
+B=results/libero10x16/lr3e-4
+python scripts/pool_blocks.py $B/eval-b --pairs base+ns0:universal+chunk0+ns0 base+ns0:task+c2f0+ns0 \
+  base+ns0:stage+c2f0+ns0 base+ns0:mapvla+c2f0+ns0 universal+chunk0+ns0:task+c2f0+ns0 task+c2f0+ns0:stage+c2f0+ns0 \
+  stage+c2f0+ns0:mapvla+c2f0+ns0 universal+chunk0+ns0:stage+c2f0+ns0 stage+ns0:stage+c2f0+ns0 mapvla+ns0:mapvla+c2f0+ns0 \
+  base:stage+c2f0+ns0 base:mapvla+c2f0+ns0 stage:stage+c2f0+ns0 mapvla:mapvla+c2f0+ns0 \
+  mapvla+zero+independent+T1e9:stage+c2f0+ns0 mapvla+zero+independent+T1e9:mapvla+c2f0+ns0 \
+  --markdown $B/noise_scale/tuned_for_sampler.md --json $B/noise_scale/tuned_for_sampler.json
+python scripts/pool_blocks.py $B/eval-b --pairs base:universal universal:task task:stage base:task base:stage \
+  --markdown $B/task_rung_b.md --json $B/task_rung_b.json
+mapvla report --main $B/eval-b --library artifacts/memory-libero10x16-lr3e-4 \
+  --prompt-losses $B/prompt_losses_fresh.json --out $B/report-b
 # the recorded report (few-shot section, init 0-9, after the first block; re-run after each later one, last
 # at 05:31 UTC with few-shot on init 0-19)
 mapvla report --main results/libero10x16/eval --perturbations results/libero10x16/lr3e-4/perturbations \
