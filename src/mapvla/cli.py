@@ -135,7 +135,7 @@ def _evaluate_variants(a: argparse.Namespace) -> list:
     noise = getattr(a, "noise", "shared")
     scale = float(getattr(a, "noise_scale", 1.0))
     first_pass = getattr(a, "first_pass", "base")
-    from mapvla.online.augmented import valid_noise_scale
+    from mapvla.shared.checks import valid_noise_scale
 
     if not valid_noise_scale(scale):
         raise UserError(f"--noise-scale {scale:g}: must be a finite number >= 0 (1: the policy's own sampler)")

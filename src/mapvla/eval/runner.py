@@ -212,7 +212,8 @@ def check_evaluation(
 
     ``init_states``: the number of init states of each task of the suite (default: read from LIBERO)."""
     from mapvla.envs.perturbations import get_perturbation
-    from mapvla.online.augmented import FIRST_PASS, MODES, NOISE, NORMALIZE, PROMPTS, valid_noise_scale
+    from mapvla.online.augmented import FIRST_PASS, MODES, NOISE, NORMALIZE, PROMPTS
+    from mapvla.shared.checks import valid_noise_scale
 
     if not variants:
         raise EvaluationError("variants: none given; evaluate needs at least one")

@@ -453,32 +453,20 @@ def tune_prompts(
     if heldout is not None and cfg.cache_prefix and heldout_cache is None:
         heldout_cache = PrefixCache(policy, heldout, dtype=cfg.cache_dtype, progress=progress)
     eval_on = "heldout" if heldout is not None else "train"
-    ev = (
-        FixedEval(
-            policy,
-            heldout,
-            heldout_index,
-            num_prompts,
-            cfg.eval_frames,
-            cfg.eval_flow_samples,
-            cfg.eval_seed,
-            heldout_cache,
-            cfg.noise_scale,
-            cfg.objective,
-        )
-        if heldout is not None
-        else FixedEval(
-            policy,
-            frames,
-            prompt_index,
-            num_prompts,
-            cfg.eval_frames,
-            cfg.eval_flow_samples,
-            cfg.eval_seed,
-            cache,
-            cfg.noise_scale,
-            cfg.objective,
-        )
+    ev_frames, ev_index, ev_cache = (
+        (heldout, heldout_index, heldout_cache) if heldout is not None else (frames, prompt_index, cache)
+    )
+    ev = FixedEval(
+        policy,
+        ev_frames,
+        ev_index,
+        num_prompts,
+        cfg.eval_frames,
+        cfg.eval_flow_samples,
+        cfg.eval_seed,
+        ev_cache,
+        cfg.noise_scale,
+        cfg.objective,
     )
     base_pp = ev.per_prompt(ev.base)
     base_norms = token_norms(cache, policy, frames)
@@ -744,8 +732,8 @@ def _tune_hash(cfg: TuneConfig) -> str:
     """The config's hash as a resume check; ``noise_scale`` and ``objective`` at their defaults are left out, so a
     run state written before those settings existed still resumes."""
     d = asdict(cfg)
-    for k, default in (("noise_scale", 1.0), ("objective", "flow")):
-        if d.get(k) == default:
+    for k in ("noise_scale", "objective"):
+        if d[k] == TuneConfig.__dataclass_fields__[k].default:
             del d[k]
     return config_hash(d)
 

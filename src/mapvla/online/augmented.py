@@ -23,7 +23,7 @@ from mapvla.offline.library import MemoryLibrary
 from mapvla.online.ensemble import ensemble
 from mapvla.online.retrieval import DEFAULT_RETRIEVAL_FEATURES, Retriever, pad_window
 from mapvla.policies.base import PrefixEmbedding, VLAPolicy
-from mapvla.shared.checks import valid_noise_scale  # noqa: F401  (re-exported: the online settings use it)
+from mapvla.shared.checks import valid_noise_scale
 from mapvla.shared.features import StateFeatures
 from mapvla.shared.schema import Observation, TaskIdentity
 

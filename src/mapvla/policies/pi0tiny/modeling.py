@@ -127,6 +127,14 @@ def suffix_attention_mask(horizon: int, device: torch.device | str = "cpu") -> t
     return m
 
 
+def _masked_mean(err: torch.Tensor, action_mask: torch.Tensor | None, k: int, b: int) -> torch.Tensor:
+    """Per-sample (K, B) mean of ``err`` (K * B, H) over the real (not padded) actions of ``action_mask`` (B, H)."""
+    if action_mask is None:
+        return err.mean(-1).view(k, b)
+    m = action_mask.to(err.dtype).repeat(k, 1)
+    return ((err * m).sum(-1) / m.sum(-1).clamp_min(1.0)).view(k, b)
+
+
 class Pi0TinyPolicy(nn.Module):
     """The built-in policy. Implements :class:`mapvla.policies.base.VLAPolicy`."""
 
@@ -300,19 +308,14 @@ class Pi0TinyPolicy(nn.Module):
         signal per vision-encoder and prefix-transformer pass.
         """
         k, b = time.shape
-        cache = self.prefix_cache(prefix)
-        cache = [(kk.repeat(k, 1, 1, 1), vv.repeat(k, 1, 1, 1)) for kk, vv in cache]
+        cache = self._repeated_cache(prefix, k)
         a = self.action_norm.normalize(actions).repeat(k, 1, 1)
         eps = noise.reshape(k * b, *noise.shape[2:])
         tau = time.reshape(k * b)
         t = tau.view(-1, 1, 1).to(a.dtype)
         x_tau = t * a + (1.0 - t) * eps
         pred = self.denoise(cache, prefix.mask.repeat(k, 1), inp.state.repeat(k, 1), x_tau, tau)
-        err = (pred - (eps - a)).pow(2).mean(-1)
-        if action_mask is None:
-            return err.mean(-1).view(k, b)
-        m = action_mask.to(err.dtype).repeat(k, 1)
-        return ((err * m).sum(-1) / m.sum(-1).clamp_min(1.0)).view(k, b)
+        return _masked_mean((pred - (eps - a)).pow(2).mean(-1), action_mask, k, b)
 
     @torch.no_grad()
     def sample_actions(
@@ -348,16 +351,16 @@ class Pi0TinyPolicy(nn.Module):
         The sampler's own Euler steps, kept differentiable, so a prompt can be tuned for the chunk it makes
         (prompt tuning's ``objective="chunk"``); at zero noise this is the deterministic sampler's error."""
         k, b = noise.shape[:2]
-        cache = [(kk.repeat(k, 1, 1, 1), vv.repeat(k, 1, 1, 1)) for kk, vv in self.prefix_cache(prefix)]
+        cache = self._repeated_cache(prefix, k)
         x = self._euler(
             cache, prefix.mask.repeat(k, 1), inp.state.repeat(k, 1), noise.reshape(k * b, *noise.shape[2:]), num_steps
         )
         a = self.action_norm.normalize(actions).repeat(k, 1, 1)
-        err = (x - a).pow(2).mean(-1)
-        if action_mask is None:
-            return err.mean(-1).view(k, b)
-        m = action_mask.to(err.dtype).repeat(k, 1)
-        return ((err * m).sum(-1) / m.sum(-1).clamp_min(1.0)).view(k, b)
+        return _masked_mean((x - a).pow(2).mean(-1), action_mask, k, b)
+
+    def _repeated_cache(self, prefix: PrefixEmbedding, k: int) -> list[tuple]:
+        """The prefix's keys/values once, repeated for ``k`` draws (draw-major, as the losses reshape them)."""
+        return [(kk.repeat(k, 1, 1, 1), vv.repeat(k, 1, 1, 1)) for kk, vv in self.prefix_cache(prefix)]
 
     # ------------------------------------------------------------------ helpers
     def sample_time(self, batch: int, generator: torch.Generator | None = None) -> torch.Tensor:
