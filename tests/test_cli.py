@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from mapvla.cli import _evaluate_variants, build_parser, main
+from mapvla.cli import _evaluate_variants, _scale_mismatch_note, build_parser, main
 from mapvla.eval.runner import EvalJob, Protocol, Variant
 from mapvla.policies import resolve_device
 from mapvla.shared.errors import InputError, UserError
@@ -248,6 +248,28 @@ def test_a_noise_scale_names_every_variant_the_base_included(capsys):
     with pytest.raises(SystemExit):
         main(argv)
     assert "--noise-scale is evaluated in process" in capsys.readouterr().err
+
+
+def test_a_library_tuned_for_another_sampler_is_noted(tmp_path):
+    import json
+
+    def library(tune):
+        d = tmp_path / f"lib{len(list(tmp_path.iterdir()))}"
+        d.mkdir()
+        (d / "library.json").write_text(json.dumps({"settings": {"tune": tune} if tune is not None else {}}))
+        return str(d)
+
+    at0 = library({"noise_scale": 0.0})
+    note = _scale_mismatch_note(at0, ["base", "mapvla"], 1.0)
+    assert note is not None and "tuned at noise scale 0 " in note and "--noise-scale 1:" in note and at0 in note
+    assert _scale_mismatch_note(at0, ["stage"], 0.0) is None
+    assert _scale_mismatch_note(at0, ["base"], 1.0) is None  # the base reads no prompt
+    old = library(None)  # built before the field: tuned at 1
+    assert _scale_mismatch_note(old, ["task"], 1.0) is None
+    assert "tuned at noise scale 1 " in _scale_mismatch_note(old, ["task"], 0.5)
+    assert _scale_mismatch_note(str(tmp_path / "missing"), ["task"], 0.5) is None  # left to the loader
+    # the committed library was tuned at the policy's own sampler
+    assert _scale_mismatch_note(LIBRARY, ["mapvla"], 1.0) is None
 
 
 def test_first_pass_prompted_is_a_variant_of_the_full_method_only(capsys):

@@ -180,6 +180,28 @@ def _evaluate_variants(a: argparse.Namespace) -> list:
     ]
 
 
+def _scale_mismatch_note(library: str | None, modes: list, scale: float) -> str | None:
+    """A one-line note when a library's prompts were tuned for another sampler than the one evaluated.
+
+    Prompts tuned at noise scale S are fitted to the chunks the sampler returns at S (``--memory.tune.noise_scale``);
+    evaluated at another scale they are a cross-scale control, which is a legitimate run but easy to start by
+    mistake (the variant name carries the evaluated scale only). Libraries built before the field was recorded
+    were tuned at 1. Unreadable metadata is left to the loader, which names the problem."""
+    if library is None or all(m == "base" for m in modes):
+        return None
+    try:
+        meta = json.loads((Path(library) / "library.json").read_text())
+        tuned = float(((meta.get("settings") or {}).get("tune") or {}).get("noise_scale", 1.0))
+    except (OSError, ValueError, TypeError, AttributeError):
+        return None
+    if tuned == scale:
+        return None
+    return (
+        f"note: {Path(library) / 'library.json'}: prompts tuned at noise scale {tuned:g} "
+        f"(settings.tune.noise_scale), evaluated at --noise-scale {scale:g}: a cross-scale control"
+    )
+
+
 def cmd_evaluate(a: argparse.Namespace) -> None:
     from mapvla.eval.runner import Protocol, evaluate, summarize, variant_mean
     from mapvla.policies import resolve_device
@@ -204,6 +226,9 @@ def cmd_evaluate(a: argparse.Namespace) -> None:
         other = " ".join(x for x in a.prompts if x != "library")
         raise UserError(f"--prompts {other} is evaluated in process, not through --server")
     variants = _evaluate_variants(a)
+    note = _scale_mismatch_note(a.library, a.modes, float(a.noise_scale))
+    if note is not None:
+        print(f"mapvla evaluate: {note}", file=sys.stderr)
     device = resolve_device(a.device)
     eps = evaluate(
         variants,
