@@ -302,3 +302,21 @@ mapvla report --main results/libero10x16/eval --perturbations results/libero10x1
   --chunk-choice results/libero10x16/chunk_choice.json results/libero10x16/lr3e-4/chunk_choice.json \
   --out results/report
 cp results/report/experiment.json results/experiment.json
+
+# 2026-12-24, 12:16-14:35 UTC (the same family-26 EPYC, 2 workers, 1 thread each, nice 5, cores otherwise idle
+# but for short edits): every arm at S = 0 past init 10-19, the same libraries as the block above
+# (runs/s27_chain.sh, runs/s27_chain2.sh; times in runs/s27.times)
+E="--policy artifacts/pi0tiny-libero10x16/checkpoint --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.trials 10
+  --protocol.seeds 7 --workers 2 --out runs/l10/eval/lr3e4-b --noise-scale 0"
+C=runs/l10/memory-3e4-c2f-chunk0   # = artifacts/memory-libero10x16-c2f-chunk0 (+ its tuning/ folder)
+mapvla evaluate $E --protocol.first_trial 0 --library $C --modes base stage mapvla --tag c2f0    # 12:16-13:06
+mapvla evaluate $E --protocol.first_trial 0 --library runs/l10/memory-3e4-chunk0 --modes universal --tag chunk0  # 13:06-13:24
+mapvla evaluate $E --protocol.first_trial 0 --library $C --modes task --tag c2f0                # 13:24-13:40
+mapvla evaluate $E --protocol.first_trial 20 --library $C --modes base stage mapvla --tag c2f0   # 13:40-14:35
+B=results/libero10x16/lr3e-4
+python scripts/pool_blocks.py $B/eval-b --pairs base+ns0:universal+chunk0+ns0 base+ns0:task+c2f0+ns0 \
+  base+ns0:stage+c2f0+ns0 base+ns0:mapvla+c2f0+ns0 universal+chunk0+ns0:task+c2f0+ns0 task+c2f0+ns0:stage+c2f0+ns0 \
+  stage+c2f0+ns0:mapvla+c2f0+ns0 universal+chunk0+ns0:stage+c2f0+ns0 base:stage+c2f0+ns0 base:mapvla+c2f0+ns0 \
+  mapvla+zero+independent+T1e9:stage+c2f0+ns0 mapvla+zero+independent+T1e9:mapvla+c2f0+ns0 stage:stage+c2f0+ns0 \
+  universal:universal+chunk0+ns0 task:task+c2f0+ns0 base:stage \
+  --markdown $B/noise_scale/every_arm_s0.md --json $B/noise_scale/every_arm_s0.json
