@@ -198,7 +198,24 @@ def test_interrupted_run_resumes_to_the_same_dataset(tmp_path):
     resumed = collect(config(tmp_path / "a"))
     assert [c[0] for c in FakeBackend.calls[calls:]] == [1, 1]  # only task 1's attempts 1 and 2
     fresh = collect(config(tmp_path / "b"))
-    assert resumed["checksum_sha256"] == fresh["checksum_sha256"]
+    # a mismatch names its files (one fresh-clone run saw the checksums differ once; this says where)
+    assert resumed["checksum_sha256"] == fresh["checksum_sha256"], _differing_files(tmp_path / "a", tmp_path / "b")
+
+
+def _differing_files(a: Path, b: Path) -> list[str]:
+    import hashlib
+
+    def digests(root: Path) -> dict[str, str]:
+        return {
+            p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in root.rglob("*")
+            if p.is_file() and not p.relative_to(root).as_posix().startswith(skip)
+        }
+
+    skip = ("mapvla/staging", "mapvla/manifest.json", "mapvla/attempts.json")  # as the dataset checksum
+
+    da, db = digests(a), digests(b)
+    return sorted(k for k in da.keys() | db.keys() if da.get(k) != db.get(k))
 
 
 def test_attempt_cap_and_broken_expert(tmp_path):
