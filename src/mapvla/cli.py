@@ -187,17 +187,20 @@ def _scale_mismatch_note(library: str | None, modes: list, scale: float) -> str 
     evaluated at another scale they are a cross-scale control, which is a legitimate run but easy to start by
     mistake (the variant name carries the evaluated scale only). Libraries built before the field was recorded
     were tuned at 1. Unreadable metadata is left to the loader, which names the problem."""
+    from mapvla.offline.library import MANIFEST
+
     if library is None or all(m == "base" for m in modes):
         return None
+    manifest = Path(library) / MANIFEST
     try:
-        meta = json.loads((Path(library) / "library.json").read_text())
+        meta = json.loads(manifest.read_text())
         tuned = float(((meta.get("settings") or {}).get("tune") or {}).get("noise_scale", 1.0))
     except (OSError, ValueError, TypeError, AttributeError):
         return None
     if tuned == scale:
         return None
     return (
-        f"note: {Path(library) / 'library.json'}: prompts tuned at noise scale {tuned:g} "
+        f"note: {manifest}: prompts tuned at noise scale {tuned:g} "
         f"(settings.tune.noise_scale), evaluated at --noise-scale {scale:g}: a cross-scale control"
     )
 
