@@ -203,16 +203,16 @@ def test_interrupted_run_resumes_to_the_same_dataset(tmp_path):
 
 
 def _differing_files(a: Path, b: Path) -> list[str]:
+    """The files of two datasets whose contents differ, over the files the dataset checksum covers."""
     import hashlib
+
+    from mapvla.data.lerobot.paths import _CHECKSUM_EXCLUDE, _dataset_files
 
     def digests(root: Path) -> dict[str, str]:
         return {
             p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in root.rglob("*")
-            if p.is_file() and not p.relative_to(root).as_posix().startswith(skip)
+            for p in _dataset_files(root, _CHECKSUM_EXCLUDE)
         }
-
-    skip = ("mapvla/staging", "mapvla/manifest.json", "mapvla/attempts.json")  # as the dataset checksum
 
     da, db = digests(a), digests(b)
     return sorted(k for k in da.keys() | db.keys() if da.get(k) != db.get(k))
