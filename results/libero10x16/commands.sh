@@ -320,3 +320,9 @@ python scripts/pool_blocks.py $B/eval-b --pairs base+ns0:universal+chunk0+ns0 ba
   mapvla+zero+independent+T1e9:stage+c2f0+ns0 mapvla+zero+independent+T1e9:mapvla+c2f0+ns0 stage:stage+c2f0+ns0 \
   universal:universal+chunk0+ns0 task:task+c2f0+ns0 base:stage \
   --markdown $B/noise_scale/every_arm_s0.md --json $B/noise_scale/every_arm_s0.json
+# per-block and task-4 rows of docs/experiments.md (14:57): the same paired bootstrap on a subset of the records
+python -c "import json; from mapvla.eval.stats import compare_variants as c
+e=[json.loads(l) for l in open('$B/eval-b/episodes.jsonl')]
+print(c([r for r in e if r['trial']<10], 'base+ns0', 'mapvla+c2f0+ns0').to_dict())            # init 0-9
+print(c([r for r in e if 20<=r['trial']<30], 'base+ns0', 'mapvla+c2f0+ns0').to_dict())        # init 20-29
+print(c([r for r in e if r['task']==4 and r['trial']<20], 'base+ns0', 'task+c2f0+ns0').to_dict())"  # task 4
