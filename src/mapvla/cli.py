@@ -9,6 +9,7 @@
     mapvla report --main runs/x/eval/main --out runs/x/report
     mapvla experts --tasks 0 1 2 --trials 50
     mapvla diagnose --library runs/x/memory
+    mapvla gate-prompts --library runs/x/memory --screen runs/x/screen --out runs/x/memory-gated
     mapvla serve --policy ... --library ... --port 8000   # openpi's websocket protocol
 
 Configs are dataclasses; every field can be overridden, e.g. ``--train.steps 2000 --policy.width 96``
@@ -205,6 +206,29 @@ def _scale_mismatch_note(library: str | None, modes: list, scale: float) -> str 
     )
 
 
+def _screen_overlap_note(library: str | None, modes: list, protocol) -> str | None:
+    """A one-line note when a gated library (``mapvla gate-prompts``) is evaluated on init states its gate was
+    screened on: there its prompts were chosen by these very episodes' outcomes, so the run is not held out."""
+    from mapvla.offline.library import MANIFEST
+
+    if library is None or all(m == "base" for m in modes):
+        return None
+    manifest = Path(library) / MANIFEST
+    try:
+        gate = (json.loads(manifest.read_text()).get("settings") or {}).get("gate")
+        screened = {int(i) for i in gate["init_states"]}
+        seeds = {int(s) for s in gate["seeds"]}
+    except (OSError, ValueError, TypeError, AttributeError, KeyError):
+        return None
+    both = sorted(screened & set(protocol.trial_ids()))
+    if not both or not seeds & set(protocol.seeds):
+        return None
+    return (
+        f"note: {manifest}: prompts gated on init states {both} (settings.gate.init_states), which this run also "
+        "evaluates: those episodes are not held out"
+    )
+
+
 def cmd_evaluate(a: argparse.Namespace) -> None:
     from mapvla.eval.runner import Protocol, evaluate, summarize, variant_mean
     from mapvla.policies import resolve_device
@@ -229,9 +253,12 @@ def cmd_evaluate(a: argparse.Namespace) -> None:
         other = " ".join(x for x in a.prompts if x != "library")
         raise UserError(f"--prompts {other} is evaluated in process, not through --server")
     variants = _evaluate_variants(a)
-    note = _scale_mismatch_note(a.library, a.modes, float(a.noise_scale))
-    if note is not None:
-        print(f"mapvla evaluate: {note}", file=sys.stderr)
+    for note in (
+        _scale_mismatch_note(a.library, a.modes, float(a.noise_scale)),
+        _screen_overlap_note(a.library, a.modes, proto),
+    ):
+        if note is not None:
+            print(f"mapvla evaluate: {note}", file=sys.stderr)
     device = resolve_device(a.device)
     eps = evaluate(
         variants,
@@ -252,6 +279,20 @@ def cmd_evaluate(a: argparse.Namespace) -> None:
         lo, hi = wilson(s, n)
         spread = f", ± {100 * std:.1f} across {len(per_seed)} seeds" if len(per_seed) > 1 else ""
         print(f"{v:24s} success {100 * mean:5.1f}% ({s}/{n} episodes, 95% CI {100 * lo:.0f}-{100 * hi:.0f}{spread})")
+
+
+def cmd_gate_prompts(a: argparse.Namespace) -> None:
+    from mapvla.experiments.screen import gate_library, render_decisions
+
+    gated, decisions, screen = gate_library(a.library, a.screen, a.out, a.min_deficit, command=a.command_line)
+    print(render_decisions(gated, decisions, screen))
+    g = gated.settings["gate"]
+    replaced = sum(not d.kept for d in decisions)
+    print(
+        f"gated library: {a.out} ({replaced} of {len(decisions)} prompts replaced; screen: init states "
+        f"{g['init_states'][0]}..{g['init_states'][-1]}, seeds {g['seeds']}, {g['episodes_per_arm']} episodes per arm; "
+        "keep these init states out of its evaluations)"
+    )
 
 
 def cmd_report(a: argparse.Namespace) -> None:
@@ -585,6 +626,27 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_dataclass_args(s, Protocol, "protocol")
     s.set_defaults(func=cmd_evaluate)
+
+    s = sub.add_parser(
+        "gate-prompts",
+        help="keep each finer prompt only where it does not lose to its coarser one in a closed-loop screen",
+    )
+    s.add_argument("--library", required=True, help="the memory library to gate")
+    s.add_argument(
+        "--screen",
+        required=True,
+        help="an evaluation folder with the base and every granularity of --library (mapvla evaluate --modes base "
+        "universal task stage) on init states no evaluation uses",
+    )
+    s.add_argument("--out", required=True, help="folder of the gated library (new)")
+    s.add_argument(
+        "--min-deficit",
+        type=float,
+        default=0.3,
+        help="a prompt is replaced by its coarser one when its screen success rate is this much below (in (0, 1]; "
+        "0.3: 2 of 5 episodes per task)",
+    )
+    s.set_defaults(func=cmd_gate_prompts)
 
     s = sub.add_parser("report", help="write report.md, experiment.json and plots from evaluation folders")
     s.add_argument("--main")

@@ -1,0 +1,229 @@
+"""The closed-loop prompt gate: its rule against a plain reference, the screen reader's checks, the command."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mapvla.cli import _screen_overlap_note, main
+from mapvla.eval.runner import Protocol, Variant, _write_protocol
+from mapvla.experiments.screen import ScreenError, gate_library, read_screen
+from mapvla.offline.gate import Rate, gate_prompts
+from mapvla.offline.library import LibraryError, MemoryLibrary, TaskMemory
+
+M, D = 3, 4
+
+
+def make_library(stages=(2, 3, 1), seed=0) -> MemoryLibrary:
+    gen = torch.Generator().manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    tasks = []
+    for i, k in enumerate(stages):
+        n = 6 * k
+        tasks.append(
+            TaskMemory(
+                key=f"libero_10/{i}",
+                instruction=f"task {i}",
+                states=[rng.normal(size=(n, 8)).astype(np.float32)],
+                actions=[rng.normal(size=(n, 7)).astype(np.float32)],
+                labels=[np.repeat(np.arange(k), 6)],
+                num_stages=k,
+                reference=0,
+                keyposes=np.arange(k + 1),
+                suite="libero_10",
+                task_id=i,
+            )
+        )
+    # every row distinct and nonzero, so a row says where it came from
+    prompts = {
+        "universal": torch.rand((1, M, D), generator=gen) + 1,
+        "task": torch.rand((len(stages), M, D), generator=gen) + 2,
+        "stage": torch.rand((sum(stages), M, D), generator=gen) + 3,
+    }
+    return MemoryLibrary(fingerprint={"prefix_shape": [M, D]}, settings={"window": 4}, tasks=tasks, prompts=prompts)
+
+
+def reference_gate(lib: MemoryLibrary, rates: dict[str, list[float]], pooled: dict[str, float], md: float):
+    """The rule written out per task, level by level, without the incremental bookkeeping."""
+    zeros = torch.zeros(M, D)
+    u_kept = pooled["base"] - pooled["universal"] < md
+    U = lib.prompts["universal"][0] if u_kept else zeros
+    out = {"universal": U[None].clone(), "task": [], "stage": []}
+    for t, task in enumerate(lib.tasks):
+        rate_u = rates["universal"][t] if u_kept else rates["base"][t]
+        t_kept = rate_u - rates["task"][t] < md
+        T = lib.prompts["task"][t] if t_kept else U
+        rate_t = rates["task"][t] if t_kept else rate_u
+        s_kept = rate_t - rates["stage"][t] < md
+        first = sum(x.num_stages for x in lib.tasks[:t])
+        for k in range(task.num_stages):
+            out["stage"].append(lib.prompts["stage"][first + k] if s_kept else T)
+        out["task"].append(T)
+    return {"universal": out["universal"], "task": torch.stack(out["task"]), "stage": torch.stack(out["stage"])}
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    counts=st.lists(st.lists(st.integers(0, 5), min_size=4, max_size=4), min_size=3, max_size=3),
+    md=st.sampled_from([0.01, 0.2, 0.3, 0.5, 1.0]),
+)
+def test_gate_matches_the_rule_written_out(counts, md):
+    lib = make_library()
+    arms = ("base", "universal", "task", "stage")
+    screen = {a: {t: Rate(counts[t][j], 5) for t in range(3)} for j, a in enumerate(arms)}
+    rates = {a: [screen[a][t].rate for t in range(3)] for a in arms}
+    pooled = {a: sum(counts[t][j] for t in range(3)) / 15 for j, a in enumerate(arms)}
+    got, decisions = gate_prompts(lib, screen, md)
+    want = reference_gate(lib, rates, pooled, md)
+    for g in ("universal", "task", "stage"):
+        assert torch.equal(got[g], want[g]), g
+    assert len(decisions) == 1 + 3 + 3
+    # the source library is left as it was
+    assert torch.equal(lib.prompts["stage"], make_library().prompts["stage"])
+
+
+def test_a_collapsing_task_prompt_falls_back_and_its_stages_follow():
+    lib = make_library()
+    five = {t: Rate(4, 5) for t in range(3)}
+    screen = {"base": five, "universal": five, "task": {**five, 1: Rate(1, 5)}, "stage": dict(five)}
+    screen["stage"][1] = Rate(2, 5)  # above the failed task prompt, but 2 below the universal it fell back to
+    got, decisions = gate_prompts(lib, screen, 0.3)
+    assert torch.equal(got["task"][1], lib.prompts["universal"][0])
+    assert torch.equal(got["task"][0], lib.prompts["task"][0])
+    assert torch.equal(got["stage"][2], lib.prompts["universal"][0])  # task 1's stages are rows 2-4
+    assert torch.equal(got["stage"][4], lib.prompts["universal"][0])
+    assert torch.equal(got["stage"][1], lib.prompts["stage"][1])
+    d = {(x.level, x.task): x for x in decisions}
+    assert d[("task", 1)].replaced_by == "universal" and d[("stage", 1)].parent == "universal"
+    assert d[("stage", 1)].parent_rate == 0.8 and not d[("stage", 1)].kept
+
+
+def test_gate_refuses_a_screen_without_every_arm_and_task():
+    lib = make_library()
+    five = {t: Rate(4, 5) for t in range(3)}
+    with pytest.raises(LibraryError, match="no 'stage' arm"):
+        gate_prompts(lib, {"base": five, "universal": five, "task": five}, 0.3)
+    with pytest.raises(LibraryError, match=r"'task' arm lacks task positions \[1, 2\]"):
+        gate_prompts(lib, {"base": five, "universal": five, "task": {0: Rate(1, 5)}, "stage": five}, 0.3)
+    with pytest.raises(ValueError, match="min_deficit"):
+        gate_prompts(lib, {"base": five, "universal": five, "task": five, "stage": five}, 0.0)
+
+
+# ----------------------------------------------------------------------------------------- the screen folder
+def write_screen(folder: Path, library: str, outcomes: dict[str, dict[int, list[bool]]], first: int = 40, **extra):
+    folder.mkdir(parents=True, exist_ok=True)
+    variants = [
+        Variant(name="base+ns0", policy="ckpt", mode="base", noise_scale=0.0),
+        *(
+            Variant(name=f"{g}+x+ns0", policy="ckpt", mode=g, library=extra.get(g, library), noise_scale=0.0)
+            for g in ("universal", "task", "stage")
+        ),
+    ]
+    n = max(len(v) for per in outcomes.values() for v in per.values())
+    protocol = Protocol(tasks=tuple(sorted(next(iter(outcomes.values())))), trials=n, seeds=(7,), first_trial=first)
+    _write_protocol(folder, variants, protocol)
+    names = {"base": "base+ns0", **{g: f"{g}+x+ns0" for g in ("universal", "task", "stage")}}
+    with open(folder / "episodes.jsonl", "w") as f:
+        for arm, per in outcomes.items():
+            for task, oks in per.items():
+                for i, ok in enumerate(oks):
+                    rec = {"variant": names[arm], "task": task, "seed": 7, "trial": first + i, "success": ok}
+                    f.write(json.dumps(rec) + "\n")
+
+
+def all_arms(per_task: dict[int, list[bool]], **override) -> dict[str, dict[int, list[bool]]]:
+    out = {a: {t: list(v) for t, v in per_task.items()} for a in ("base", "universal", "task", "stage")}
+    for arm, per in override.items():
+        out[arm].update(per)
+    return out
+
+
+@pytest.fixture()
+def saved(tmp_path):
+    lib = make_library()
+    path = tmp_path / "lib"
+    lib.save(path)
+    return lib, path
+
+
+def test_gate_library_end_to_end(saved, tmp_path):
+    lib, path = saved
+    ok = [True, True, True, True, False]
+    write_screen(tmp_path / "screen", str(path), all_arms({0: ok, 1: ok, 2: ok}, task={1: [False] * 4 + [True]}))
+    gated, decisions, screen = gate_library(path, tmp_path / "screen", tmp_path / "gated", 0.3, command="x")
+    back = MemoryLibrary.load(tmp_path / "gated")
+    assert torch.equal(back.prompts["task"][1], lib.prompts["universal"][0])
+    assert torch.equal(back.prompts["task"][0], lib.prompts["task"][0])
+    assert torch.equal(back.prompts["stage"], lib.prompts["stage"])  # stage (4/5) is 3/5 above the 1/5 task prompt
+    g = back.settings["gate"]
+    assert g["init_states"] == [40, 41, 42, 43, 44] and g["seeds"] == [7] and g["episodes_per_arm"] == 15
+    assert g["rates"]["task"]["libero_10/1"] == [1, 5] and g["noise_scale"] == 0.0
+    assert [d["task"] for d in g["decisions"] if not d["kept"]] == ["libero_10/1"]
+    # a byte-identical copy of the library counts as the screened one; a different library does not
+    shutil.copytree(path, tmp_path / "copy")
+    gate_library(tmp_path / "copy", tmp_path / "screen", tmp_path / "gated2", 0.3)
+    make_library(seed=1).save(tmp_path / "other")
+    with pytest.raises(ScreenError, match="no unperturbed 'universal' variant of library"):
+        gate_library(tmp_path / "other", tmp_path / "screen", tmp_path / "gated3", 0.3)
+    with pytest.raises(ScreenError, match="already holds a library"):
+        gate_library(path, tmp_path / "screen", tmp_path / "gated", 0.3)
+    with pytest.raises(ScreenError, match="already gated"):
+        gate_library(tmp_path / "gated", tmp_path / "screen", tmp_path / "gated4", 0.3)
+    with pytest.raises(ScreenError, match="is the source library"):
+        gate_library(path, tmp_path / "screen", path, 0.3)
+
+
+@pytest.mark.parametrize(
+    "edit, match",
+    [
+        (lambda o: o["stage"][2].pop(), r"'stage\+x\+ns0' ran 14 episodes, 0 without a base partner and 1 base"),
+        (lambda o: [o[a].pop(2) for a in o], r"leave out library tasks \['libero_10/2'\]"),
+    ],
+)
+def test_read_screen_refuses_an_unfinished_screen(saved, tmp_path, edit, match):
+    lib, path = saved
+    outcomes = all_arms({0: [True] * 5, 1: [False] * 5, 2: [True, False] * 2 + [True]})
+    edit(outcomes)
+    write_screen(tmp_path / "screen", str(path), outcomes)
+    with pytest.raises(ScreenError, match=match):
+        read_screen(tmp_path / "screen", path, lib)
+
+
+def test_read_screen_refuses_errors_and_foreign_folders(saved, tmp_path):
+    lib, path = saved
+    with pytest.raises(ScreenError, match="not an evaluation folder"):
+        read_screen(tmp_path / "nothing", path, lib)
+    write_screen(tmp_path / "screen", str(path), all_arms({t: [True] * 5 for t in range(3)}))
+    with open(tmp_path / "screen" / "episodes.jsonl", "a") as f:
+        f.write(json.dumps({"variant": "task+x+ns0", "task": 0, "seed": 7, "trial": 45, "error": "died"}) + "\n")
+    with pytest.raises(ScreenError, match="1 episodes of the screen's arms could not be run"):
+        read_screen(tmp_path / "screen", path, lib)
+
+
+def test_cli_gate_prompts(saved, tmp_path, capsys):
+    lib, path = saved
+    write_screen(tmp_path / "screen", str(path), all_arms({t: [True] * 5 for t in range(3)}, stage={2: [False] * 5}))
+    main(["gate-prompts", "--library", str(path), "--screen", str(tmp_path / "screen"), "--out", str(tmp_path / "g")])
+    out = capsys.readouterr().out
+    assert "| libero_10/2 | 5/5 | 5/5 | 5/5 | 0/5 | kept | -> task |" in out
+    assert "1 of 7 prompts replaced" in out and "init states 40..44" in out
+    with pytest.raises(SystemExit) as e:
+        args = ["--library", str(path), "--screen", str(tmp_path / "screen"), "--out", str(tmp_path / "h")]
+        main(["gate-prompts", *args, "--min-deficit", "1.5"])
+    assert e.value.code == 2
+    assert "error: --min-deficit must be in (0, 1]" in capsys.readouterr().err
+    # an evaluation on the screened init states is noted; one beside them is not
+    proto = Protocol(trials=10, first_trial=35, seeds=(7,))
+    note = _screen_overlap_note(str(tmp_path / "g"), ["stage"], proto)
+    assert note is not None and "[40, 41, 42, 43, 44]" in note and "not held out" in note
+    assert _screen_overlap_note(str(tmp_path / "g"), ["stage"], Protocol(trials=20, first_trial=0)) is None
+    assert _screen_overlap_note(str(tmp_path / "g"), ["base"], proto) is None
+    assert _screen_overlap_note(str(tmp_path / "g"), ["stage"], Protocol(trials=10, first_trial=35, seeds=(8,))) is None
+    assert _screen_overlap_note(str(path), ["stage"], proto) is None  # an ungated library
