@@ -227,3 +227,75 @@ def test_cli_gate_prompts(saved, tmp_path, capsys):
     assert _screen_overlap_note(str(tmp_path / "g"), ["base"], proto) is None
     assert _screen_overlap_note(str(tmp_path / "g"), ["stage"], Protocol(trials=10, first_trial=35, seeds=(8,))) is None
     assert _screen_overlap_note(str(path), ["stage"], proto) is None  # an ungated library
+
+
+def test_compose_gated_arm_takes_changed_tasks_from_the_gated_variant():
+    from mapvla.experiments.screen import changed_tasks, compose_gated_arm
+
+    gate = {
+        "rates": {"base": {"a/0": [1, 5], "a/1": [1, 5], "a/2": [1, 5]}},
+        "decisions": [
+            {"level": "universal", "task": None, "kept": True},
+            {"level": "task", "task": "a/1", "kept": False},
+            {"level": "task", "task": "a/0", "kept": True},
+            {"level": "stage", "task": "a/2", "kept": False},
+        ],
+    }
+    assert changed_tasks(gate, "task") == {"a/1"} and changed_tasks(gate, "mapvla") == {"a/2"}
+    assert changed_tasks(gate, "universal") == set()
+    ids = {"a/0": 0, "a/1": 1, "a/2": 2}
+
+    def rec(v, t, i, ok, steps=100):
+        return {"variant": v, "task": t, "trial": i, "seed": 7, "success": ok, "steps": steps}
+
+    eps = [rec("task+src", t, i, False) for t in range(3) for i in range(4)]
+    eps += [rec("task+g", 1, i, True) for i in range(4)]  # the changed task
+    eps += [rec("task+g", 0, 0, False), rec("task+g", 0, 1, True, 90)]  # a repeat of an unchanged task
+    out, check = compose_gated_arm(eps, gate, "task", "task+src", "task+g", ids, name="task+gated")
+    assert len(out) == 12 and {r["variant"] for r in out} == {"task+gated"}
+    assert [r["success"] for r in out if r["task"] == 1] == [True] * 4
+    assert {r["composed_from"] for r in out if r["task"] != 1} == {"task+src"}
+    assert check == {"repeat_pairs": 2, "same_outcome": 1, "same_steps": 1}
+    with pytest.raises(ScreenError, match=r"changed the stage prompts of tasks \[2\]"):
+        compose_gated_arm(eps, gate, "stage", "task+src", "task+g", ids)
+
+
+def test_gated_ladder_script(saved, tmp_path, capsys):
+    from conftest import load_script
+
+    lib, path = saved
+    ok = [True, True, True, True, False]
+    write_screen(tmp_path / "screen", str(path), all_arms({0: ok, 1: ok, 2: ok}, task={1: [False] * 5}))
+    gate_library(path, tmp_path / "screen", tmp_path / "gated", 0.3)
+    folder = tmp_path / "eval"
+    folder.mkdir()
+    with open(folder / "episodes.jsonl", "w") as f:
+        for t in range(3):
+            for i in range(10):
+                for v, ok in [("base+ns0", i < 5), ("universal+x+ns0", i < 6), ("task+x+ns0", i < 6 and t != 1)]:
+                    f.write(json.dumps({"variant": v, "task": t, "trial": i, "seed": 7, "success": ok}) + "\n")
+                for v in ("stage+x+ns0", "mapvla+x+ns0"):
+                    f.write(json.dumps({"variant": v, "task": t, "trial": i, "seed": 7, "success": i < 7}) + "\n")
+                if t == 1:  # the gated task prompt is the universal one: it succeeds where universal did
+                    f.write(
+                        json.dumps({"variant": "task+g+ns0", "task": t, "trial": i, "seed": 7, "success": i < 6}) + "\n"
+                    )
+    script = load_script("gated_ladder")
+    args = [
+        str(folder),
+        "--gated",
+        str(tmp_path / "gated"),
+        "--source-tag",
+        "x",
+        "--gated-tag",
+        "g",
+        "--suffix",
+        "+ns0",
+    ]
+    assert script.main([*args, "--json", str(tmp_path / "l.json")]) == 0
+    out = capsys.readouterr().out
+    assert "| task vs universal | 30 | 18 vs 18 | +0.0" in out  # gated: task 1 falls back to universal
+    assert "| task, gated vs ungated | 30 | 18 vs 12 | +20.0" in out
+    assert "changed by the gate: universal: none; task: ['libero_10/1']; stage: none" in out
+    rows = json.loads((tmp_path / "l.json").read_text())["rows"]
+    assert rows[0]["label"] == "universal vs base" and rows[0]["pairs"] == 30

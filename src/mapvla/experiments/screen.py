@@ -217,3 +217,53 @@ def render_decisions(library: MemoryLibrary, decisions: Sequence, screen: Mappin
             f"(screen {100 * u.rate:.0f}% vs base {100 * u.parent_rate:.0f}%, pooled)"
         )
     return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------ the gated arms, from their sources
+def changed_tasks(gate: Mapping, level: str) -> set[str]:
+    """Task keys whose ``level`` arm (task, stage or mapvla: mapvla uses the stage prompts) the gate changed,
+    from a gated library's ``settings.gate``."""
+    if level not in ("universal", "task", "stage", "mapvla"):
+        raise ValueError(f"level {level!r}: one of universal, task, stage, mapvla")
+    prompts = "stage" if level == "mapvla" else level
+    if prompts == "universal":
+        replaced = any(d["level"] == "universal" and not d["kept"] for d in gate["decisions"])
+        return set(gate["rates"]["base"]) if replaced else set()
+    return {d["task"] for d in gate["decisions"] if d["level"] == prompts and not d["kept"]}
+
+
+def compose_gated_arm(
+    episodes: Sequence[Mapping],
+    gate: Mapping,
+    level: str,
+    source: str,
+    gated: str,
+    task_ids: Mapping[str, int],
+    name: str | None = None,
+) -> tuple[list[dict], dict]:
+    """The gated library's ``level`` arm on every task: the ``gated`` variant's episodes where the gate changed
+    the task's prompts, the ``source`` variant's (the ungated library, the same prompts) elsewhere.
+
+    Returns the records (renamed ``name``, default ``gated``; each with ``composed_from``) and a check on the
+    tasks both variants ran although the gate left them alone: pairs and outcome agreements (at noise scale 0 a
+    rollout is a function of its prompts, init state and seed, so they should agree). A changed task without
+    gated episodes raises ``ScreenError``."""
+    name = name or gated
+    changed = {task_ids[k] for k in changed_tasks(gate, level)}
+    src = {pair_key(r): r for r in episodes if r.get("variant") == source and not r.get("error")}
+    gat = {pair_key(r): r for r in episodes if r.get("variant") == gated and not r.get("error")}
+    missing = sorted({k[0] for k in src if k[0] in changed} - {k[0] for k in gat})
+    if missing:
+        raise ScreenError(
+            f"the gate changed the {level} prompts of tasks {missing}, but {gated!r} has no episodes there"
+        )
+    out = []
+    for key, rec in sorted(src.items()):
+        use = gat.get(key) if key[0] in changed else rec
+        if use is None:
+            continue  # a changed task's pair the gated variant has not run (yet)
+        out.append(dict(use, variant=name, composed_from=use["variant"]))
+    both = [k for k in gat if k in src and k[0] not in changed]
+    agree = sum(bool(gat[k]["success"]) == bool(src[k]["success"]) for k in both)
+    same_steps = sum(gat[k].get("steps") == src[k].get("steps") for k in both)
+    return out, {"repeat_pairs": len(both), "same_outcome": agree, "same_steps": same_steps}

@@ -1,0 +1,125 @@
+"""The ablation ladder of a gated library (``mapvla gate-prompts``) inside one evaluation folder, each gated arm
+composed from its source library's arm on the tasks the gate left alone and from the gated variant where it
+changed the prompts (:func:`mapvla.experiments.screen.compose_gated_arm`):
+
+    python scripts/gated_ladder.py results/libero10x16/lr3e-4/eval-b \\
+        --gated artifacts/memory-libero10x16-c2f-chunk0-gated --source-tag c2f0 --gated-tag gate --suffix +ns0 \\
+        --init 0 19 --markdown results/.../gated_ladder.md
+
+Every comparison is paired on (task, init state, seed); the repeat check counts, on tasks the gate left alone
+but the gated variant also ran, how often the two variants' episodes agree.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import sys
+from pathlib import Path
+
+from mapvla.eval.runner import read_episodes
+from mapvla.eval.stats import compare_variants
+from mapvla.experiments.screen import ScreenError, changed_tasks, compose_gated_arm
+from mapvla.shared.io import write_json, write_text
+
+
+def _pts(x: float) -> str:
+    return f"{100 * x:+.1f}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("folder", type=Path, help="evaluation folder (episodes.jsonl)")
+    p.add_argument("--gated", type=Path, required=True, help="the gated library (its library.json holds the gate)")
+    p.add_argument("--source-tag", required=True, help="--tag of the source library's variants (task+TAG...)")
+    p.add_argument("--gated-tag", required=True, help="--tag of the gated library's variants")
+    p.add_argument("--suffix", default="", help="what follows the tag in every name (e.g. +ns0)")
+    p.add_argument("--base", default=None, help="the base variant (default: base + suffix)")
+    p.add_argument("--init", type=int, nargs=2, metavar=("FIRST", "LAST"), help="only these init states")
+    p.add_argument("--json", type=Path)
+    p.add_argument("--markdown", type=Path)
+    a = p.parse_args(argv)
+    try:
+        gate = json.loads((a.gated / "library.json").read_text(encoding="utf-8"))["settings"]["gate"]
+        tasks = json.loads((a.gated / "library.json").read_text(encoding="utf-8"))["tasks"]
+    except (OSError, KeyError, json.JSONDecodeError) as e:
+        p.error(f"--gated {a.gated}: not a gated library ({e})")
+    ids = {t["key"]: int(t["task_id"]) for t in tasks}
+    eps = [r for r in read_episodes(a.folder / "episodes.jsonl")]
+    if a.init:
+        eps = [r for r in eps if a.init[0] <= int(r.get("init_state", r.get("trial"))) <= a.init[1]]
+    base = a.base or f"base{a.suffix}"
+    src = {lvl: f"{lvl}+{a.source_tag}{a.suffix}" for lvl in ("universal", "task", "stage", "mapvla")}
+    gat = {lvl: f"{lvl}+{a.gated_tag}{a.suffix}" for lvl in ("universal", "task", "stage", "mapvla")}
+    arms = {"base": base}
+    records = [r for r in eps if r.get("variant") == base]
+    checks = {}
+    for lvl in ("universal", "task", "stage", "mapvla"):
+        if lvl == "universal" and not changed_tasks(gate, "universal"):
+            arms[lvl] = src[lvl]  # the gate kept it: the source library's universal arm is the gated one
+            records += [r for r in eps if r.get("variant") == src[lvl]]
+            continue
+        try:
+            composed, checks[lvl] = compose_gated_arm(eps, gate, lvl, src[lvl], gat[lvl], ids, name=f"{lvl}+gated")
+        except ScreenError as e:
+            p.error(str(e))
+        arms[lvl] = f"{lvl}+gated"
+        records += composed
+    records += [r for r in eps if r.get("variant") == src["task"]]
+    pairs = [
+        ("base", "universal"),
+        ("universal", "task"),
+        ("task", "stage"),
+        ("stage", "mapvla"),
+        ("base", "stage"),
+        ("base", "mapvla"),
+    ]
+    rows = []
+    for x, y in pairs:
+        c = compare_variants(records, arms[x], arms[y])
+        rows.append((f"{y} vs {x}", c))
+    c = compare_variants(records, src["task"], arms["task"])
+    rows.append(("task, gated vs ungated", c))
+    lines = [
+        f"Gated ladder, {a.folder}" + (f", init {a.init[0]}-{a.init[1]}" if a.init else "") + f" ({_dt.date.today()})",
+        "",
+        f"`python scripts/gated_ladder.py {' '.join(sys.argv[1:] if argv is None else argv)}`",
+        "",
+        "arms: " + ", ".join(f"{k} = {v}" for k, v in arms.items()),
+        "changed by the gate: "
+        + "; ".join(f"{lvl}: {sorted(changed_tasks(gate, lvl)) or 'none'}" for lvl in ("universal", "task", "stage")),
+        "",
+        "| comparison | pairs | success | difference [95% paired bootstrap] | McNemar p |",
+        "|---|---|---|---|---|",
+    ]
+    out = []
+    for label, c in rows:
+        if c is None:
+            lines.append(f"| {label} | 0 | - | - | - |")
+            continue
+        n = c.pairs
+        lines.append(
+            f"| {label} | {n} | {round(c.variant_success * n)} vs {round(c.baseline_success * n)} | "
+            f"{_pts(c.difference)} [{_pts(c.ci_low)}, {_pts(c.ci_high)}] | {c.mcnemar_p:.2g} |"
+        )
+        out.append(dict(c.to_dict(), label=label))
+    lines.append("")
+    lines.append(
+        "repeat check (tasks left alone that the gated variant also ran): "
+        + "; ".join(
+            f"{k}: {v['same_outcome']}/{v['repeat_pairs']} same outcome, {v['same_steps']} same length"
+            for k, v in checks.items()
+        )  # fmt: skip
+    )
+    text = "\n".join(lines)
+    print(text)
+    if a.markdown:
+        write_text(a.markdown, text + "\n")
+    if a.json:
+        write_json(a.json, {"arms": arms, "rows": out, "repeat_check": checks, "gate": gate})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
