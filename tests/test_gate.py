@@ -184,7 +184,7 @@ def test_gate_library_end_to_end(saved, tmp_path):
     "edit, match",
     [
         (lambda o: o["stage"][2].pop(), r"'stage\+x\+ns0' ran 14 episodes, 0 without a base partner and 1 base"),
-        (lambda o: [o[a].pop(2) for a in o], r"leave out library tasks \['libero_10/2'\]"),
+        (lambda o: [o[a].pop(2) for a in o], r"leaving out library tasks \[.libero_10/2.\]"),
     ],
 )
 def test_read_screen_refuses_an_unfinished_screen(saved, tmp_path, edit, match):

@@ -99,18 +99,6 @@ def read_screen(
         if len(set(map(str, seen.values()))) > 1:
             raise ScreenError(f"{proto_path}: the screen's arms differ in {field}: {seen}")
 
-    positions: dict[int, int] = {}
-    for tid in protocol.get("tasks", []):
-        try:
-            positions[int(tid)] = library.task_position(int(tid))
-        except KeyError:
-            continue  # a screened task the library does not hold is not gated
-    uncovered = [t.key for i, t in enumerate(library.tasks) if i not in positions.values()]
-    if uncovered:
-        raise ScreenError(
-            f"{proto_path}: the screen's tasks {protocol.get('tasks')} leave out library tasks {uncovered}"
-        )
-
     keys: dict[str, dict[tuple, bool]] = {arm: {} for arm in arms}
     by_name = {v["name"]: arm for arm, v in arms.items()}
     failed = 0
@@ -124,6 +112,19 @@ def read_screen(
         keys[arm][pair_key(rec)] = bool(rec["success"])
     if failed:
         raise ScreenError(f"{eps_path}: {failed} episodes of the screen's arms could not be run; rerun the evaluation")
+    # the tasks come from the episodes, not from protocol.json (which keeps only the latest request's)
+    positions: dict[int, int] = {}
+    for tid in sorted({k[0] for k in keys["base"]}):
+        try:
+            positions[tid] = library.task_position(tid)
+        except KeyError:
+            continue  # a screened task the library does not hold is not gated
+    uncovered = [t.key for i, t in enumerate(library.tasks) if i not in positions.values()]
+    if uncovered:
+        raise ScreenError(
+            f"{eps_path}: the screen's base episodes cover tasks {sorted({k[0] for k in keys['base']})}, "
+            f"leaving out library tasks {uncovered}"
+        )
     sets = {arm: set(k) for arm, k in keys.items()}
     ref = sets["base"]
     for arm, s in sets.items():
