@@ -143,6 +143,33 @@ def test_a_folder_of_another_protocol_is_refused(tmp_path):
         check(out=out)
 
 
+def test_a_library_changed_in_place_is_refused(tmp_path):
+    import shutil
+
+    from mapvla.offline.library import MemoryLibrary, library_digest
+
+    lib = tmp_path / "lib"
+    shutil.copytree(LIBRARY, lib)
+    mine = Variant("mapvla", POLICY, "mapvla", str(lib))
+    out = tmp_path / "eval"
+    _folder_with_one_episode(out, Protocol(tasks=(5, 6)), variants=(BASE, mine))
+    stored = {v["name"]: v for v in json.loads((out / "protocol.json").read_text())["variants"]}
+    assert stored["mapvla"]["library_sha256"] == library_digest(lib) and "library_sha256" not in stored["base"]
+    check([BASE, mine], out=out)  # the same content: resumes
+    # rebuilt in place with other prompts: the path is the same, the episodes would not be
+    edited = MemoryLibrary.load(lib)
+    edited.prompts["stage"] = edited.prompts["stage"] + 1.0
+    edited.save(lib)
+    with pytest.raises(EvaluationError, match=r"variant 'mapvla' was evaluated there with other content at library"):
+        check([BASE, mine], out=out)
+    # a folder written before the digest was recorded resumes as before
+    meta = json.loads((out / "protocol.json").read_text())
+    for v in meta["variants"]:
+        v.pop("library_sha256", None)
+    (out / "protocol.json").write_text(json.dumps(meta))
+    check([BASE, mine], out=out)
+
+
 def test_protocol_json_of_an_older_run_is_understood(tmp_path):
     from dataclasses import asdict
 

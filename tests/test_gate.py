@@ -178,6 +178,19 @@ def test_gate_library_end_to_end(saved, tmp_path):
         gate_library(tmp_path / "gated", tmp_path / "screen", tmp_path / "gated4", 0.3)
     with pytest.raises(ScreenError, match="is the source library"):
         gate_library(path, tmp_path / "screen", path, 0.3)
+    # the screen recorded the library's content digest: a moved copy is still recognised, an older screen
+    # without the digest only by its recorded path (or a byte-identical folder there)
+    shutil.move(tmp_path / "copy", tmp_path / "moved")
+    shutil.move(path, tmp_path / "away")
+    gate_library(tmp_path / "moved", tmp_path / "screen", tmp_path / "gated5", 0.3)
+    meta = json.loads((tmp_path / "screen" / "protocol.json").read_text())
+    for v in meta["variants"]:
+        v.pop("library_sha256", None)
+    (tmp_path / "screen" / "protocol.json").write_text(json.dumps(meta))
+    with pytest.raises(ScreenError, match="no unperturbed 'universal' variant of library"):
+        gate_library(tmp_path / "moved", tmp_path / "screen", tmp_path / "gated6", 0.3)
+    shutil.move(tmp_path / "away", path)
+    gate_library(tmp_path / "moved", tmp_path / "screen", tmp_path / "gated6", 0.3)
 
 
 @pytest.mark.parametrize(

@@ -363,7 +363,8 @@ def _check_folder(out: Path, variants: Sequence[Variant], protocol: Protocol) ->
                 f"{out}: holds episodes of another protocol (protocol.{k}: stored {stored_ident.get(k)!r}, "
                 f"now {now[k]!r}); use the stored value to resume, or evaluate into another folder"
             )
-    old = {v["name"]: _variant_identity(v) for v in stored.get("variants", [])}
+    stored_variants = {v["name"]: v for v in stored.get("variants", [])}
+    old = {name: _variant_identity(v) for name, v in stored_variants.items()}
     for v in variants:
         if v.name in old:
             mine = _variant_identity(asdict(v))
@@ -373,6 +374,28 @@ def _check_folder(out: Path, variants: Sequence[Variant], protocol: Protocol) ->
                         f"{out}: variant {v.name!r} was evaluated there with another {k} (stored {a!r}, now "
                         f"{mine[k]!r}); give this variant another name, or evaluate into another folder"
                     )
+            # the same path with other content (a library rebuilt or edited in place) would mix two libraries'
+            # episodes under one name; folders written before the digest was recorded have none to compare
+            was, now = stored_variants[v.name].get("library_sha256"), _library_digest(v)
+            if was is not None and now is not None and was != now:
+                raise EvaluationError(
+                    f"{out}: variant {v.name!r} was evaluated there with other content at library {v.library} "
+                    f"(stored sha256 {was[:12]}..., now {now[:12]}...); give this variant another name, or "
+                    "evaluate into another folder"
+                )
+
+
+def _library_digest(v: Variant) -> str | None:
+    """The content digest of a variant's library (None without one, through a server, or if unreadable: the
+    library checks name that problem)."""
+    from mapvla.offline.library import library_digest
+
+    if v.library is None or v.server is not None or v.mode == "base":
+        return None
+    try:
+        return library_digest(v.library)
+    except OSError:
+        return None
 
 
 def _write_protocol(out: Path, variants: Sequence[Variant], protocol: Protocol) -> None:
@@ -384,6 +407,9 @@ def _write_protocol(out: Path, variants: Sequence[Variant], protocol: Protocol) 
             merged = {v["name"]: v for v in json.loads(ppath.read_text(encoding="utf-8")).get("variants", [])}
     for v in variants:
         merged[v.name] = asdict(v)
+        digest = _library_digest(v)
+        if digest is not None:
+            merged[v.name]["library_sha256"] = digest
     write_json(
         ppath,
         {"protocol": asdict(protocol), "identity": protocol_identity(protocol), "variants": list(merged.values())},

@@ -8,14 +8,14 @@ states kept out of every evaluation, e.g.::
         --protocol.trials 5 --out runs/screen
     mapvla gate-prompts --library L --screen runs/screen --out L-gated
 
-Everything the gate relies on is checked before it decides: one variant per arm, all of this library (the
-recorded path, or a folder with byte-identical arrays), one policy, one sampler, no perturbation, and every arm
-on the same (task, init state, seed) triples of every library task.
+Everything the gate relies on is checked before it decides: one variant per arm, all of this library (by the
+content digest the evaluation recorded; for older folders, the recorded path or a byte-identical folder there),
+one policy, one sampler, no perturbation, and every arm on the same (task, init state, seed) triples of every
+library task.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from collections.abc import Mapping, Sequence
@@ -24,7 +24,7 @@ from pathlib import Path
 from mapvla.eval.runner import read_episodes
 from mapvla.eval.stats import pair_key
 from mapvla.offline.gate import LEVELS, Rate, gate_prompts
-from mapvla.offline.library import ARRAYS, MANIFEST, MemoryLibrary
+from mapvla.offline.library import ARRAYS, MANIFEST, MemoryLibrary, library_digest
 from mapvla.shared.errors import InputError
 
 PROTOCOL = "protocol.json"
@@ -35,21 +35,19 @@ class ScreenError(InputError):
     """A screen folder the gate cannot rely on (its message names the folder, the variant or the field)."""
 
 
-def _digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _same_library(recorded: str | None, library: Path) -> bool:
+def _same_library(variant: Mapping, library: Path) -> bool:
+    """Whether a screen variant ran ``library``: by the content digest the evaluation recorded, or, for folders
+    written before it was recorded, by the path or a byte-identical folder at the recorded path."""
+    digest = variant.get("library_sha256")
+    if digest is not None:
+        return digest == library_digest(library)
+    recorded = variant.get("library")
     if recorded is None:
         return False
     rec = Path(recorded)
     if rec.resolve() == library.resolve():
         return True
-    return (rec / ARRAYS).is_file() and _digest(rec / ARRAYS) == _digest(library / ARRAYS)
+    return (rec / MANIFEST).is_file() and (rec / ARRAYS).is_file() and library_digest(rec) == library_digest(library)
 
 
 def read_screen(
@@ -79,7 +77,7 @@ def read_screen(
             and v.get("perturbation", "none") == "none"
             and v.get("prompts", "library") == "library"
             and v.get("server") is None
-            and (arm == "base" or _same_library(v.get("library"), library_path))
+            and (arm == "base" or _same_library(v, library_path))
         ]
         if not found:
             others = sorted({str(v.get("library")) for v in variants if v.get("mode") == arm})

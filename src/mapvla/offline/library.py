@@ -8,6 +8,7 @@ and says exactly what does not match.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import dataclass, field
@@ -30,6 +31,18 @@ MANIFEST = "library.json"
 
 class LibraryError(InputError):
     """A memory library that is missing, corrupt, of another format version, or tuned for another policy."""
+
+
+def library_digest(path: str | os.PathLike) -> str:
+    """sha256 of a library folder's content (its arrays, then its manifest): the same for any byte-identical
+    copy, different after any change to prompts, demonstrations or settings. Recorded by an evaluation beside
+    the library's path, so a folder's episodes stay tied to the library content that produced them."""
+    h = hashlib.sha256()
+    for name in (ARRAYS, MANIFEST):
+        with open(Path(path) / name, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
 
 
 @dataclass
