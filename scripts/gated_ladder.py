@@ -56,10 +56,6 @@ def main(argv: list[str] | None = None) -> int:
     records = [r for r in eps if r.get("variant") == base]
     checks = {}
     for lvl in ("universal", "task", "stage", "mapvla"):
-        if lvl == "universal" and not changed_tasks(gate, "universal"):
-            arms[lvl] = src[lvl]  # the gate kept it: the source library's universal arm is the gated one
-            records += [r for r in eps if r.get("variant") == src[lvl]]
-            continue
         try:
             composed, checks[lvl] = compose_gated_arm(eps, gate, lvl, src[lvl], gat[lvl], ids, name=f"{lvl}+gated")
         except ScreenError as e:

@@ -264,10 +264,12 @@ def test_compose_gated_arm_takes_changed_tasks_from_the_gated_variant():
     eps = [rec("task+src", t, i, False) for t in range(3) for i in range(4)]
     eps += [rec("task+g", 1, i, True) for i in range(4)]  # the changed task
     eps += [rec("task+g", 0, 0, False), rec("task+g", 0, 1, True, 90)]  # a repeat of an unchanged task
+    eps += [rec("task+g", 0, 9, True)]  # a pair the source has not run: the gated variant's, same prompts
     out, check = compose_gated_arm(eps, gate, "task", "task+src", "task+g", ids, name="task+gated")
-    assert len(out) == 12 and {r["variant"] for r in out} == {"task+gated"}
+    assert len(out) == 13 and {r["variant"] for r in out} == {"task+gated"}
+    assert [r["composed_from"] for r in out if r["trial"] == 9] == ["task+g"]
     assert [r["success"] for r in out if r["task"] == 1] == [True] * 4
-    assert {r["composed_from"] for r in out if r["task"] != 1} == {"task+src"}
+    assert {r["composed_from"] for r in out if r["task"] != 1 and r["trial"] < 9} == {"task+src"}
     assert check == {"repeat_pairs": 2, "same_outcome": 1, "same_steps": 1}
     with pytest.raises(ScreenError, match=r"changed the stage prompts of tasks \[2\]"):
         compose_gated_arm(eps, gate, "stage", "task+src", "task+g", ids)

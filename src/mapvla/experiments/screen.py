@@ -241,7 +241,8 @@ def compose_gated_arm(
     name: str | None = None,
 ) -> tuple[list[dict], dict]:
     """The gated library's ``level`` arm on every task: the ``gated`` variant's episodes where the gate changed
-    the task's prompts, the ``source`` variant's (the ungated library, the same prompts) elsewhere.
+    the task's prompts, elsewhere the ``source`` variant's (the ungated library, the same prompts) or, on pairs
+    the source has not run, the gated variant's.
 
     Returns the records (renamed ``name``, default ``gated``; each with ``composed_from``) and a check on the
     tasks both variants ran although the gate left them alone: pairs and outcome agreements (at noise scale 0 a
@@ -257,8 +258,10 @@ def compose_gated_arm(
             f"the gate changed the {level} prompts of tasks {missing}, but {gated!r} has no episodes there"
         )
     out = []
-    for key, rec in sorted(src.items()):
-        use = gat.get(key) if key[0] in changed else rec
+    for key in sorted(set(src) | set(gat)):
+        # where the gate changed the prompts only the gated variant's episodes count; elsewhere both variants
+        # ran the same prompts, and the source's episode (the one earlier comparisons used) is taken first
+        use = gat.get(key) if key[0] in changed else src.get(key, gat.get(key))
         if use is None:
             continue  # a changed task's pair the gated variant has not run (yet)
         out.append(dict(use, variant=name, composed_from=use["variant"]))
