@@ -326,3 +326,27 @@ e=[json.loads(l) for l in open('$B/eval-b/episodes.jsonl')]
 print(c([r for r in e if r['trial']<10], 'base+ns0', 'mapvla+c2f0+ns0').to_dict())            # init 0-9
 print(c([r for r in e if 20<=r['trial']<30], 'base+ns0', 'mapvla+c2f0+ns0').to_dict())        # init 20-29
 print(c([r for r in e if r['task']==4 and r['trial']<20], 'base+ns0', 'task+c2f0+ns0').to_dict())"  # task 4
+
+# 2026-12-24, 15:18-17:50 UTC (the same family-26 EPYC, 2 workers, 1 thread each, nice 5; scripts
+# runs/s28_screen.sh, runs/s28_chain.sh, runs/s28_chain3b.sh; times in runs/s28.times): a closed-loop gate on the
+# c2f0 library. The screen: base and every granularity on init 40-44 (never evaluated), S = 0, seed 7.
+C=runs/l10/memory-3e4-c2f-chunk0   # = artifacts/memory-libero10x16-c2f-chunk0 (byte-identical)
+G=runs/l10/memory-3e4-c2f-chunk0-gated   # = artifacts/memory-libero10x16-c2f-chunk0-gated
+mapvla evaluate --policy artifacts/pi0tiny-libero10x16/checkpoint --library $C --protocol.tasks 0 1 2 3 4 5 6 7 8 9 \
+  --protocol.trials 5 --protocol.first_trial 40 --protocol.seeds 7 --workers 2 --out runs/l10/eval/screen-c2f0 \
+  --noise-scale 0 --tag c2f0 --modes base universal task stage                                # 15:18-15:51
+mapvla gate-prompts --library $C --screen runs/l10/eval/screen-c2f0 --out $G   # the rule's default, --min-deficit 0.3
+# the gated arms on init 0-19 where the gate changed a prompt (tasks 1 2 4 7), one unchanged task as a repeat check,
+# c2f0's own universal arm (the gate kept it), then the gated stage and mapvla arms on init 20-29 where they changed
+# (with base, stage and mapvla of c2f0 there since 13:40: those three gated arms on init 0-29)
+E="--policy artifacts/pi0tiny-libero10x16/checkpoint --protocol.seeds 7 --workers 2 --out runs/l10/eval/lr3e4-b --noise-scale 0"
+mapvla evaluate $E --library $G --tag gate --modes task stage mapvla --protocol.tasks 1 2 4 7 --protocol.trials 20  # 15:51-16:30
+mapvla evaluate $E --library $G --tag gate --modes stage mapvla --protocol.tasks 0 --protocol.trials 10            # 16:30-16:34
+mapvla evaluate $E --library $C --tag c2f0 --modes universal --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.trials 20
+E20="$E --library $G --tag gate --protocol.first_trial 20 --protocol.trials 10"
+mapvla evaluate $E20 --modes stage mapvla --protocol.tasks 1 4
+B=results/libero10x16/lr3e-4
+python scripts/gated_ladder.py $B/eval-b --gated artifacts/memory-libero10x16-c2f-chunk0-gated --source-tag c2f0 \
+  --gated-tag gate --suffix +ns0 --init 0 19 --markdown $B/screen-c2f0/gated_ladder_0-19.md --json $B/screen-c2f0/gated_ladder_0-19.json
+python scripts/gated_ladder.py $B/eval-b --gated artifacts/memory-libero10x16-c2f-chunk0-gated --source-tag c2f0 \
+  --gated-tag gate --suffix +ns0 --init 0 29 --markdown $B/screen-c2f0/gated_ladder_0-29.md --json $B/screen-c2f0/gated_ladder_0-29.json
