@@ -18,9 +18,10 @@ import json
 import sys
 from pathlib import Path
 
-from mapvla.eval.runner import read_episodes
+from mapvla.eval.runner import EPISODES, read_episodes
 from mapvla.eval.stats import compare_variants
 from mapvla.experiments.screen import ScreenError, changed_tasks, compose_gated_arm
+from mapvla.offline.library import MANIFEST
 from mapvla.shared.io import write_json, write_text
 
 
@@ -41,12 +42,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--markdown", type=Path)
     a = p.parse_args(argv)
     try:
-        gate = json.loads((a.gated / "library.json").read_text(encoding="utf-8"))["settings"]["gate"]
-        tasks = json.loads((a.gated / "library.json").read_text(encoding="utf-8"))["tasks"]
+        manifest = json.loads((a.gated / MANIFEST).read_text(encoding="utf-8"))
+        gate, tasks = manifest["settings"]["gate"], manifest["tasks"]
     except (OSError, KeyError, json.JSONDecodeError) as e:
         p.error(f"--gated {a.gated}: not a gated library ({e})")
     ids = {t["key"]: int(t["task_id"]) for t in tasks}
-    eps = [r for r in read_episodes(a.folder / "episodes.jsonl")]
+    eps = read_episodes(a.folder / EPISODES)
     if a.init:
         eps = [r for r in eps if a.init[0] <= int(r.get("init_state", r.get("trial"))) <= a.init[1]]
     base = a.base or f"base{a.suffix}"

@@ -181,6 +181,20 @@ def _evaluate_variants(a: argparse.Namespace) -> list:
     ]
 
 
+def _noted_library(library: str | None, modes: list) -> tuple[Path | None, dict | None]:
+    """``(manifest path, settings)`` of the library that ``mapvla evaluate``'s notes read; settings None when no
+    mode uses the library or its manifest is unreadable (the loader's checks name that problem)."""
+    from mapvla.offline.library import MANIFEST
+
+    if library is None or all(m == "base" for m in modes):
+        return None, None
+    manifest = Path(library) / MANIFEST
+    try:
+        return manifest, json.loads(manifest.read_text()).get("settings") or {}
+    except (OSError, ValueError, AttributeError):
+        return manifest, None
+
+
 def _scale_mismatch_note(library: str | None, modes: list, scale: float) -> str | None:
     """A one-line note when a library's prompts were tuned for another sampler than the one evaluated.
 
@@ -188,15 +202,12 @@ def _scale_mismatch_note(library: str | None, modes: list, scale: float) -> str 
     evaluated at another scale they are a cross-scale control, which is a legitimate run but easy to start by
     mistake (the variant name carries the evaluated scale only). Libraries built before the field was recorded
     were tuned at 1. Unreadable metadata is left to the loader, which names the problem."""
-    from mapvla.offline.library import MANIFEST
-
-    if library is None or all(m == "base" for m in modes):
+    manifest, settings = _noted_library(library, modes)
+    if settings is None:
         return None
-    manifest = Path(library) / MANIFEST
     try:
-        meta = json.loads(manifest.read_text())
-        tuned = float(((meta.get("settings") or {}).get("tune") or {}).get("noise_scale", 1.0))
-    except (OSError, ValueError, TypeError, AttributeError):
+        tuned = float((settings.get("tune") or {}).get("noise_scale", 1.0))
+    except (ValueError, TypeError, AttributeError):
         return None
     if tuned == scale:
         return None
@@ -209,16 +220,14 @@ def _scale_mismatch_note(library: str | None, modes: list, scale: float) -> str 
 def _screen_overlap_note(library: str | None, modes: list, protocol) -> str | None:
     """A one-line note when a gated library (``mapvla gate-prompts``) is evaluated on init states its gate was
     screened on: there its prompts were chosen by these very episodes' outcomes, so the run is not held out."""
-    from mapvla.offline.library import MANIFEST
-
-    if library is None or all(m == "base" for m in modes):
+    manifest, settings = _noted_library(library, modes)
+    if settings is None:
         return None
-    manifest = Path(library) / MANIFEST
     try:
-        gate = (json.loads(manifest.read_text()).get("settings") or {}).get("gate")
+        gate = settings.get("gate")
         screened = {int(i) for i in gate["init_states"]}
         seeds = {int(s) for s in gate["seeds"]}
-    except (OSError, ValueError, TypeError, AttributeError, KeyError):
+    except (ValueError, TypeError, AttributeError, KeyError):
         return None
     both = sorted(screened & set(protocol.trial_ids()))
     if not both or not seeds & set(protocol.seeds):

@@ -21,33 +21,30 @@ import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from mapvla.eval.runner import read_episodes
+from mapvla.eval.runner import EPISODES, PROTOCOL, read_episodes
 from mapvla.eval.stats import pair_key
 from mapvla.offline.gate import LEVELS, Rate, gate_prompts
 from mapvla.offline.library import ARRAYS, MANIFEST, MemoryLibrary, library_digest
 from mapvla.shared.errors import InputError
-
-PROTOCOL = "protocol.json"
-EPISODES = "episodes.jsonl"
 
 
 class ScreenError(InputError):
     """A screen folder the gate cannot rely on (its message names the folder, the variant or the field)."""
 
 
-def _same_library(variant: Mapping, library: Path) -> bool:
-    """Whether a screen variant ran ``library``: by the content digest the evaluation recorded, or, for folders
-    written before it was recorded, by the path or a byte-identical folder at the recorded path."""
-    digest = variant.get("library_sha256")
-    if digest is not None:
-        return digest == library_digest(library)
+def _same_library(variant: Mapping, library: Path, digest: str) -> bool:
+    """Whether a screen variant ran ``library`` (whose content digest is ``digest``): by the digest the evaluation
+    recorded, or, for folders written before it was recorded, by the path or a byte-identical folder there."""
+    recorded_digest = variant.get("library_sha256")
+    if recorded_digest is not None:
+        return recorded_digest == digest
     recorded = variant.get("library")
     if recorded is None:
         return False
     rec = Path(recorded)
     if rec.resolve() == library.resolve():
         return True
-    return (rec / MANIFEST).is_file() and (rec / ARRAYS).is_file() and library_digest(rec) == library_digest(library)
+    return (rec / MANIFEST).is_file() and (rec / ARRAYS).is_file() and library_digest(rec) == digest
 
 
 def read_screen(
@@ -68,6 +65,7 @@ def read_screen(
     except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as e:
         raise ScreenError(f"{proto_path}: not a mapvla evaluation protocol ({e})") from e
     levels = [g for g in LEVELS if g in library.prompts]
+    digest = library_digest(library_path)
     arms: dict[str, dict] = {}
     for arm in ("base", *levels):
         found = [
@@ -77,7 +75,7 @@ def read_screen(
             and v.get("perturbation", "none") == "none"
             and v.get("prompts", "library") == "library"
             and v.get("server") is None
-            and (arm == "base" or _same_library(v, library_path))
+            and (arm == "base" or _same_library(v, library_path, digest))
         ]
         if not found:
             others = sorted({str(v.get("library")) for v in variants if v.get("mode") == arm})
@@ -137,9 +135,7 @@ def read_screen(
         for (task, _init, _seed), ok in outcomes.items():
             if task in positions:
                 per.setdefault(positions[task], []).append(ok)
-        empty = [library.tasks[p].key for p in range(len(library.tasks)) if p not in per]
-        if empty:
-            raise ScreenError(f"{eps_path}: no {arm!r} episodes yet for library tasks {empty}")
+        # every library task is in per: the base covers them all and every arm ran the base's triples
         screen[arm] = {p: Rate(sum(v), len(v)) for p, v in per.items()}
     inits = sorted({k[1] for k in ref})
     seeds = sorted({k[2] for k in ref})

@@ -22,7 +22,7 @@ init states must stay out of every evaluation of the gated library (``mapvla eva
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -65,15 +65,7 @@ class Decision:
     replaced_by: str | None  # "base" (zeros), "universal" or "task", when not kept
 
     def to_dict(self) -> dict:
-        return {
-            "level": self.level,
-            "task": self.task,
-            "kept": self.kept,
-            "rate": self.rate,
-            "parent": self.parent,
-            "parent_rate": self.parent_rate,
-            "replaced_by": self.replaced_by,
-        }
+        return asdict(self)
 
 
 def gate_prompts(
