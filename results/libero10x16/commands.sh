@@ -350,3 +350,14 @@ python scripts/gated_ladder.py $B/eval-b --gated artifacts/memory-libero10x16-c2
   --gated-tag gate --suffix +ns0 --init 0 19 --markdown $B/screen-c2f0/gated_ladder_0-19.md --json $B/screen-c2f0/gated_ladder_0-19.json
 python scripts/gated_ladder.py $B/eval-b --gated artifacts/memory-libero10x16-c2f-chunk0-gated --source-tag c2f0 \
   --gated-tag gate --suffix +ns0 --init 0 29 --markdown $B/screen-c2f0/gated_ladder_0-29.md --json $B/screen-c2f0/gated_ladder_0-29.json
+# the per-block and gated-vs-ungated rows of docs/experiments.md (17:23), and the screen's paired rows (17:42)
+python -c "import json; from mapvla.eval.stats import compare_variants as c
+from mapvla.experiments.screen import compose_gated_arm
+e=[json.loads(l) for l in open('$B/eval-b/episodes.jsonl') if json.loads(l)['trial'] < 30]
+g=json.load(open('artifacts/memory-libero10x16-c2f-chunk0-gated/library.json')); ids={t['key']: t['task_id'] for t in g['tasks']}
+r=[x for x in e if x['variant'] in ('base+ns0', 'stage+c2f0+ns0', 'mapvla+c2f0+ns0')]
+for lvl in ('stage', 'mapvla'): r += compose_gated_arm(e, g['settings']['gate'], lvl, lvl+'+c2f0+ns0', lvl+'+gate+ns0', ids, name=lvl+'+gated')[0]
+print(c(r, 'mapvla+c2f0+ns0', 'mapvla+gated').to_dict()); print(c(r, 'stage+c2f0+ns0', 'stage+gated').to_dict())
+for lo in (0, 10, 20): print(lo, c([x for x in r if lo <= x['trial'] < lo+10], 'base+ns0', 'mapvla+gated').to_dict())
+s=[json.loads(l) for l in open('$B/screen-c2f0/episodes.jsonl')]
+for v in ('universal', 'task', 'stage'): print(v, c(s, 'base+ns0', v+'+c2f0+ns0').to_dict())"
