@@ -361,3 +361,61 @@ print(c(r, 'mapvla+c2f0+ns0', 'mapvla+gated').to_dict()); print(c(r, 'stage+c2f0
 for lo in (0, 10, 20): print(lo, c([x for x in r if lo <= x['trial'] < lo+10], 'base+ns0', 'mapvla+gated').to_dict())
 s=[json.loads(l) for l in open('$B/screen-c2f0/episodes.jsonl')]
 for v in ('universal', 'task', 'stage'): print(v, c(s, 'base+ns0', v+'+c2f0+ns0').to_dict())"
+
+# 2026-12-24, 18:20-20:15 UTC (the same family-26 EPYC, 2 workers, 1 thread each, nice 5, cores otherwise idle
+# but for edits and the table scripts; runs/s29_chain.sh, runs/s29_chain2.sh; times in runs/s29.times): the gated
+# library's whole ladder on init 30-39 and base + MAP-VLA on init 45-49, init states no gate decision and no
+# earlier evaluation used; the c2f0 arms beside it where the gate changed the prompts
+G=artifacts/memory-libero10x16-c2f-chunk0-gated
+C=artifacts/memory-libero10x16-c2f-chunk0
+E="--policy artifacts/pi0tiny-libero10x16/checkpoint --protocol.first_trial 30 --protocol.trials 10 --protocol.seeds 7
+  --workers 2 --out runs/l10/eval/gated-30 --noise-scale 0"
+A="--protocol.tasks 0 1 2 3 4 5 6 7 8 9"
+mapvla evaluate $E $A --library $G --tag gate --modes base mapvla          # 18:20-18:50
+mapvla evaluate $E $A --library $G --tag gate --modes stage                # 18:50-19:07
+mapvla evaluate $E $A --library $G --tag gate --modes task                 # 19:07-19:24
+mapvla evaluate $E $A --library $G --tag gate --modes universal            # 19:24-19:41
+mapvla evaluate $E --protocol.tasks 1 4 --library $C --tag c2f0 --modes mapvla stage   # 19:41-19:50
+mapvla evaluate $E --protocol.tasks 1 2 4 7 --library $C --tag c2f0 --modes task       # 19:50-19:57
+mapvla evaluate --policy artifacts/pi0tiny-libero10x16/checkpoint --protocol.first_trial 45 --protocol.trials 5 \
+  --protocol.seeds 7 --workers 2 --out runs/l10/eval/gated-45 --noise-scale 0 $A --library $G --tag gate \
+  --modes base mapvla                                                      # 19:57-
+B=results/libero10x16/lr3e-4   # gated-30/ and gated-45/ hold those folders' episodes.jsonl and protocol.json
+python scripts/pool_blocks.py $B/gated-30 --pairs base+ns0:universal+gate+ns0 universal+gate+ns0:task+gate+ns0 \
+  task+gate+ns0:stage+gate+ns0 stage+gate+ns0:mapvla+gate+ns0 base+ns0:task+gate+ns0 base+ns0:stage+gate+ns0 \
+  base+ns0:mapvla+gate+ns0 task+c2f0+ns0:task+gate+ns0 stage+c2f0+ns0:stage+gate+ns0 mapvla+c2f0+ns0:mapvla+gate+ns0 \
+  --markdown $B/gated-30/ladder.md --json $B/gated-30/ladder.json
+python scripts/pool_blocks.py $B/gated-30 $B/gated-45 --pairs base+ns0:mapvla+gate+ns0 \
+  --markdown $B/gated-45/clean_pooled.md --json $B/gated-45/clean_pooled.json
+# the pooled rows of docs/experiments.md (20:16): eval-b's init 0-29 (gated arms composed as in the block above) with
+# gated-30/ and gated-45/; 'ungated' = the c2f0 arm where the gate changed the prompts, the same prompts elsewhere
+python - <<'PY' > $B/gated-45/pooled_0-49.md
+import json
+from mapvla.eval.stats import compare_variants as c
+from mapvla.experiments.screen import compose_gated_arm
+B = 'results/libero10x16/lr3e-4'
+rd = lambda p: [json.loads(l) for l in open(p)]
+g = json.load(open('artifacts/memory-libero10x16-c2f-chunk0-gated/library.json'))
+ids = {t['key']: t['task_id'] for t in g['tasks']}; gate = g['settings']['gate']
+old = [x for x in rd(f'{B}/eval-b/episodes.jsonl') if x['trial'] < 30]
+new = rd(f'{B}/gated-30/episodes.jsonl') + rd(f'{B}/gated-45/episodes.jsonl')
+e = old + new
+r = [x for x in e if x['variant'] == 'base+ns0']
+for lvl in ('stage', 'mapvla'):  # gated: the gate's variant where it changed prompts, c2f0's elsewhere (or gate's)
+    r += compose_gated_arm(e, gate, lvl, lvl + '+c2f0+ns0', lvl + '+gate+ns0', ids, name=lvl + '+gated')[0]
+    # ungated: c2f0's where the gate changed prompts, else the c2f0 arm, else the gate's (the same prompts)
+    r += compose_gated_arm(e, gate, lvl, lvl + '+gate+ns0', lvl + '+c2f0+ns0', ids, name=lvl + '+ungated')[0]
+def show(label, rec, a, b):
+    x = c(rec, a, b); n = x.pairs
+    print(f'| {label} | {n} | {round(x.variant_success*n)} vs {round(x.baseline_success*n)} | '
+          f'{100*x.difference:+.1f} [{100*x.ci_low:+.1f}, {100*x.ci_high:+.1f}] | {x.mcnemar_p:.2g} |')
+print('| comparison | pairs | success | difference [95% paired bootstrap] | McNemar p |\n|---|---|---|---|---|')
+show('gated MAP-VLA vs base, init 30-39 + 45-49', [x for x in r if x['trial'] >= 30], 'base+ns0', 'mapvla+gated')
+show('gated MAP-VLA vs base, init 0-39 + 45-49', r, 'base+ns0', 'mapvla+gated')
+r40 = [x for x in r if x['trial'] < 40]
+show('gated stage vs base, init 0-39', r40, 'base+ns0', 'stage+gated')
+show('ungated MAP-VLA vs base, init 0-39', r40, 'base+ns0', 'mapvla+ungated')
+show('gated vs ungated MAP-VLA, init 0-39', r40, 'mapvla+ungated', 'mapvla+gated')
+show('gated vs ungated MAP-VLA, init 30-39', [x for x in r40 if x['trial'] >= 30], 'mapvla+ungated', 'mapvla+gated')
+show('gated MAP-VLA vs gated stage, init 0-39', r40, 'stage+gated', 'mapvla+gated')
+PY
