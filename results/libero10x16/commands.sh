@@ -419,3 +419,9 @@ show('gated vs ungated MAP-VLA, init 0-39', r40, 'mapvla+ungated', 'mapvla+gated
 show('gated vs ungated MAP-VLA, init 30-39', [x for x in r40 if x['trial'] >= 30], 'mapvla+ungated', 'mapvla+gated')
 show('gated MAP-VLA vs gated stage, init 0-39', r40, 'stage+gated', 'mapvla+gated')
 PY
+# does a seed change an S = 0 rollout? (20:28 UTC, nothing else running): the base on init 40 at seed 8, against
+# seed 7's episodes in screen-c2f0/ (the same on 8 of 10 tasks; tasks 8 and 9, with a stove and a microwave that
+# LIBERO places from the seed, differ)
+mapvla evaluate --policy artifacts/pi0tiny-libero10x16/checkpoint --library $C --protocol.tasks 0 1 2 3 4 5 6 7 8 9 \
+  --protocol.first_trial 40 --protocol.trials 1 --protocol.seeds 8 --workers 2 --out runs/l10/eval/seedcheck \
+  --noise-scale 0 --modes base
