@@ -379,7 +379,7 @@ mapvla evaluate $E --protocol.tasks 1 4 --library $C --tag c2f0 --modes mapvla s
 mapvla evaluate $E --protocol.tasks 1 2 4 7 --library $C --tag c2f0 --modes task       # 19:50-19:57
 mapvla evaluate --policy artifacts/pi0tiny-libero10x16/checkpoint --protocol.first_trial 45 --protocol.trials 5 \
   --protocol.seeds 7 --workers 2 --out runs/l10/eval/gated-45 --noise-scale 0 $A --library $G --tag gate \
-  --modes base mapvla                                                      # 19:57-
+  --modes base mapvla                                                      # 19:57-20:12
 B=results/libero10x16/lr3e-4   # gated-30/ and gated-45/ hold those folders' episodes.jsonl and protocol.json
 python scripts/pool_blocks.py $B/gated-30 --pairs base+ns0:universal+gate+ns0 universal+gate+ns0:task+gate+ns0 \
   task+gate+ns0:stage+gate+ns0 stage+gate+ns0:mapvla+gate+ns0 base+ns0:task+gate+ns0 base+ns0:stage+gate+ns0 \
@@ -419,6 +419,13 @@ show('gated vs ungated MAP-VLA, init 0-39', r40, 'mapvla+ungated', 'mapvla+gated
 show('gated vs ungated MAP-VLA, init 30-39', [x for x in r40 if x['trial'] >= 30], 'mapvla+ungated', 'mapvla+gated')
 show('gated MAP-VLA vs gated stage, init 0-39', r40, 'stage+gated', 'mapvla+gated')
 PY
+# the universal rung over init 0-19 and 30-39 (docs/experiments.md, 20:35): c2f0's universal prompt, which the gate
+# kept unchanged, from eval-b (universal+c2f0+ns0) and gated-30 (universal+gate+ns0), against the base
+python -c "import json; from mapvla.eval.stats import compare_variants as c
+e=[json.loads(l) for l in open('$B/eval-b/episodes.jsonl')]; g=[json.loads(l) for l in open('$B/gated-30/episodes.jsonl')]
+e=[x for x in e if x['variant'] in ('base+ns0', 'universal+c2f0+ns0') and x['trial'] < 20]
+g=[dict(x, variant='universal+c2f0+ns0') if x['variant'] == 'universal+gate+ns0' else x for x in g if x['variant'] in ('base+ns0', 'universal+gate+ns0')]
+print(c(e + g, 'base+ns0', 'universal+c2f0+ns0').to_dict())"
 # does a seed change an S = 0 rollout? (20:28 UTC, nothing else running): the base on init 40 at seed 8, against
 # seed 7's episodes in screen-c2f0/ (the same on 8 of 10 tasks; tasks 8 and 9, with a stove and a microwave that
 # LIBERO places from the seed, differ)
