@@ -9,6 +9,7 @@ import torch
 from mapvla.data.frames import FrameSet
 from mapvla.offline.prompts import PromptLayout, SoftPromptBank
 from mapvla.offline.tuning import PrefixCache, TuneConfig, freeze, stage_losses, tune_prompts
+from mapvla.shared.errors import InputError
 
 
 @pytest.fixture
@@ -471,3 +472,39 @@ def test_build_coarse_to_fine_chains_the_granularities(policy, tmp_path):
     assert set(lib.prompts) == {"stage", "task", "universal"}
     with pytest.raises(ValueError, match="MemoryConfig.prompt_init is 'parent'"):
         MemoryConfig(prompt_init="parent")
+
+
+def test_task_balanced_batches_draw_tasks_then_their_groups_uniformly():
+    """balance='task': tasks uniformly whatever their number of groups, then groups uniformly within a task."""
+    from mapvla.offline.tuning import _Sampler
+
+    # task 0: three groups of very unequal size; task 1: one group; a lone frame in group 2 of task 0
+    groups = np.array([0] * 60 + [1] * 30 + [2] + [3] * 9)
+    tasks = np.array([0] * 91 + [1] * 9)
+    perm = np.random.default_rng(0).permutation(len(groups))  # the sampler must not rely on frame order
+    groups, tasks = groups[perm], tasks[perm]
+    s = _Sampler(len(groups), groups, tasks)
+    idx = np.concatenate([s(64, torch.Generator().manual_seed(i)) for i in range(200)])
+    task_freq = np.bincount(tasks[idx], minlength=2) / len(idx)
+    assert np.all(np.abs(task_freq - 0.5) < 0.02), task_freq
+    group_freq = np.bincount(groups[idx], minlength=4) / len(idx)
+    assert np.all(np.abs(group_freq - np.array([1 / 6, 1 / 6, 1 / 6, 1 / 2])) < 0.02), group_freq
+    assert set(idx[groups[idx] == 2]) == {int(np.flatnonzero(groups == 2)[0])}
+    # within a group, frames uniformly
+    in3 = idx[groups[idx] == 3]
+    assert len(set(in3)) == 9 and np.bincount(in3).max() < 2 * len(in3) / 9
+
+
+def test_task_balance_needs_tasks_that_contain_their_groups(policy, tiny_frames):
+    n = len(tiny_frames)
+    index = np.zeros(n, dtype=np.int64)
+    cfg = TuneConfig(steps=1, batch_size=2, balance="task")
+    with pytest.raises(InputError, match="needs the task of every frame"):
+        tune_prompts(policy, tiny_frames, index, 1, cfg, progress=False)
+    groups = np.arange(n) % 2
+    with pytest.raises(InputError, match="a group spans several tasks"):
+        tune_prompts(policy, tiny_frames, index, 1, cfg, progress=False, groups=groups, tasks=np.arange(n) % 3)
+    with pytest.raises(InputError, match="tasks has shape"):
+        tune_prompts(policy, tiny_frames, index, 1, cfg, progress=False, groups=groups, tasks=np.zeros(n + 1))
+    res = tune_prompts(policy, tiny_frames, index, 1, cfg, progress=False, groups=groups, tasks=np.zeros(n))
+    assert res.prompts.shape[0] == 1

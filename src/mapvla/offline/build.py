@@ -299,6 +299,7 @@ def build_memory(
             progress=progress,
             cache=cache,
             groups=ts.frame_group,
+            tasks=ts.frame_task,
             heldout=ho_frames,
             heldout_index=None if ho_frames is None else lay.index(ts.heldout_task, ts.heldout_stage),
             heldout_cache=ho_cache,

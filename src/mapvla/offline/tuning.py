@@ -15,7 +15,9 @@ What makes the signal measurable and strong enough:
   prefix pass per frame.
 - **Batches balanced across stages** (``balance="stage"``): a batch draws its (task, stage) groups
   uniformly, then a frame within the group, so a short stage (a grasp) gets as many samples as a long
-  transport and its prompt learns at the same pace.
+  transport and its prompt learns at the same pace. A prompt shared by several tasks (the universal one)
+  then weighs each task by its number of stages; ``balance="task"`` draws a task uniformly first, then one
+  of its (task, stage) groups, then a frame, so every task weighs the same and short stages still count.
 - **Evaluation with fixed draws.** Every ``eval_every`` steps and at the end, each prompt's loss is
   measured on its evaluation frames (held-out demonstrations when given, else training frames) with
   noise and time fixed once from ``eval_seed``, beside the base loss on the very same draws.
@@ -54,7 +56,7 @@ from mapvla.shared.checks import valid_noise_scale
 from mapvla.shared.errors import InputError
 from mapvla.shared.train_state import check_meta, has_run_state, load_run_state, save_run_state
 
-BALANCE = ("stage", "none")
+BALANCE = ("stage", "task", "none")
 # what a prompt is tuned on: "flow", the policy's own flow-matching loss (the paper's Eq. 3), or "chunk", the
 # squared error of the chunk the sampler returns (its Euler steps kept differentiable; a policy offers it with
 # ``sampled_chunk_loss_multi``). At noise scale 0 the flow loss is degenerate for tau > 0 (x_tau = tau * A
@@ -85,7 +87,8 @@ class TuneConfig:
     # mean to the action, where a prompt tuned at 1 has never been trained)
     noise_scale: float = 1.0
     objective: str = "flow"  # "flow" (the paper) or "chunk" (see OBJECTIVES)
-    balance: str = "stage"  # "stage": (task, stage) groups drawn uniformly; "none": frames drawn uniformly
+    # "stage": (task, stage) groups drawn uniformly; "task": tasks uniformly, then their groups; "none": frames
+    balance: str = "stage"
     log_base: bool = True  # also compute the base loss on every batch (same noise and time)
     eval_every: int = 0  # steps between evaluations with fixed draws (0: at the end only)
     eval_frames: int = 256  # evaluation frames per prompt, at most (evenly spaced)
@@ -343,21 +346,36 @@ def _image_tokens(policy: VLAPolicy) -> int | None:
 
 
 class _Sampler:
-    """Batch indices: frames uniformly, or groups uniformly then a frame uniformly within the group."""
+    """Batch indices: frames uniformly, or groups uniformly then a frame uniformly within the group; with
+    ``parents`` (one per frame, each group inside one parent) a parent uniformly, then one of its groups."""
 
-    def __init__(self, n: int, groups: np.ndarray | None):
+    def __init__(self, n: int, groups: np.ndarray | None, parents: np.ndarray | None = None):
         self.n = n
-        if groups is not None:
+        self.order = None
+        self.parent_starts = None
+        if groups is None:
+            return
+        if parents is None:
             order = np.argsort(groups, kind="stable")
             _, starts, sizes = np.unique(groups[order], return_index=True, return_counts=True)
-            self.order, self.starts, self.sizes = order, torch.from_numpy(starts), torch.from_numpy(sizes)
         else:
-            self.order = None
+            # frames sorted by (parent, group), so the groups of one parent are one run of the group list
+            order = np.lexsort((groups, parents))
+            pairs = np.stack([parents[order], groups[order]], axis=1)
+            _, starts, sizes = np.unique(pairs, axis=0, return_index=True, return_counts=True)
+            _, p_starts, p_sizes = np.unique(parents[order][starts], return_index=True, return_counts=True)
+            self.parent_starts, self.parent_sizes = torch.from_numpy(p_starts), torch.from_numpy(p_sizes)
+        self.order, self.starts, self.sizes = order, torch.from_numpy(starts), torch.from_numpy(sizes)
 
     def __call__(self, batch: int, gen: torch.Generator) -> np.ndarray:
         if self.order is None:
             return torch.randint(0, self.n, (batch,), generator=gen).numpy()
-        g = torch.randint(0, len(self.sizes), (batch,), generator=gen)
+        if self.parent_starts is None:
+            g = torch.randint(0, len(self.sizes), (batch,), generator=gen)
+        else:
+            p = torch.randint(0, len(self.parent_sizes), (batch,), generator=gen)
+            u = torch.rand(batch, generator=gen, dtype=torch.float64)
+            g = self.parent_starts[p] + (u * self.parent_sizes[p]).long()
         within = (torch.rand(batch, generator=gen, dtype=torch.float64) * self.sizes[g]).long()
         return self.order[(self.starts[g] + within).numpy()]
 
@@ -379,6 +397,7 @@ def tune_prompts(
     progress: bool = True,
     cache: PrefixCache | None = None,
     groups: np.ndarray | None = None,
+    tasks: np.ndarray | None = None,
     heldout: FrameSet | None = None,
     heldout_index: np.ndarray | None = None,
     heldout_cache: PrefixCache | None = None,
@@ -392,8 +411,10 @@ def tune_prompts(
     zero prompt's).
 
     ``groups`` (one integer per frame; default ``prompt_index``) are what ``balance="stage"`` balances
-    batches over: pass the (task, stage) group of every frame. ``heldout`` frames with their prompt rows
-    ``heldout_index`` are the evaluation frames (else the training frames are). With ``out_dir``,
+    batches over: pass the (task, stage) group of every frame. ``balance="task"`` also needs ``tasks``, the
+    task of every frame (each group inside one task), and draws tasks uniformly before groups. ``heldout``
+    frames with their prompt rows ``heldout_index`` are the evaluation frames (else the training frames are).
+    With ``out_dir``,
     progress is checkpointed there (``tune_state.safetensors`` + ``.json``) every ``checkpoint_every``
     steps and a re-run resumes from it.
     """
@@ -409,6 +430,16 @@ def tune_prompts(
         groups = np.asarray(groups, dtype=np.int64)
         if groups.shape != prompt_index.shape:
             raise InputError(f"groups has shape {groups.shape}, expected ({len(frames)},)")
+    if cfg.balance == "task":
+        if tasks is None:
+            raise InputError("TuneConfig.balance='task' needs the task of every frame (tune_prompts(..., tasks=...))")
+        tasks = np.asarray(tasks, dtype=np.int64)
+        if tasks.shape != prompt_index.shape:
+            raise InputError(f"tasks has shape {tasks.shape}, expected ({len(frames)},)")
+        within = groups if groups is not None else prompt_index
+        pairs = np.unique(np.stack([within, tasks], axis=1), axis=0)
+        if len(np.unique(pairs[:, 0])) != len(pairs):
+            raise InputError("balance='task' needs every group inside one task; a group spans several tasks")
     if heldout is not None:
         heldout_index = np.asarray(heldout_index, dtype=np.int64) if heldout_index is not None else None
         if heldout_index is None or heldout_index.shape != (len(heldout),):
@@ -448,6 +479,8 @@ def tune_prompts(
     }
     if init is not None:  # only when given, so a run state written before the option existed still resumes
         meta["init_hash"] = _hash(init.cpu().numpy())
+    if cfg.balance == "task":  # likewise
+        meta["tasks_hash"] = _hash(tasks)
     if cfg.cache_prefix and cache is None:
         cache = PrefixCache(policy, frames, dtype=cfg.cache_dtype, progress=progress)
     if heldout is not None and cfg.cache_prefix and heldout_cache is None:
@@ -495,7 +528,9 @@ def tune_prompts(
         eval_log.append(_eval_record(0, start_pp, base_pp, ev))
 
     sampler = _Sampler(
-        len(frames), (groups if groups is not None else prompt_index) if cfg.balance == "stage" else None
+        len(frames),
+        (groups if groups is not None else prompt_index) if cfg.balance in ("stage", "task") else None,
+        tasks if cfg.balance == "task" else None,
     )
     k = cfg.flow_samples
     t0 = time.time()
@@ -666,6 +701,7 @@ def _load(folder: Path, bank, opt, gen, meta):
 
     stored = json.loads((folder / f"{STATE_NAME}.json").read_text(encoding="utf-8"))
     keys = ("tune_config_hash", "policy", "num_prompts", "index_hash", "groups_hash", "heldout_hash", "frames")
+    keys += ("init_hash", "tasks_hash")  # absent from both unless given (a state from before them still resumes)
     check_meta(folder, stored, meta, keys, "remove it or use another folder")
     t, info = load_run_state(folder, STATE_NAME, opt, gen)
     with torch.no_grad():
