@@ -76,12 +76,21 @@ def test_prompt_losses_on_demonstrations(pipeline, tmp_path):
     assert st["rel_change"] == pytest.approx(st["prompted_loss"] / st["base_loss"] - 1, rel=1e-4)
     assert st["ci95"][0] <= st["rel_change"] <= st["ci95"][1] and st["ci95"][0] < st["ci95"][1]
     assert st["prompts_evaluated"] > 0 and set(st["per_task"]) == {"libero_10/0"}
-    assert "noise_scale" not in pl
+    assert "noise_scale" not in pl and "objective" not in pl  # the library was tuned on the flow loss
+    # per task for every granularity (the universal prompt is one prompt across tasks)
+    assert all(set(pl[g]["per_task"]) == {"libero_10/0"} for g in ("stage", "task", "universal"))
+    u = pl["universal"]
+    assert u["per_task"]["libero_10/0"] == pytest.approx(u["rel_change"], rel=1e-4)  # one task: the same ratio
     # at a noise scale (a library tuned at S is measured at S): recorded, and other losses on the same frames
     main([*argv, "--data", str(DATA), "--episodes", "0", "2", "--noise-scale", "0", "--out", str(out)])
     pl0 = json.loads(out.read_text())["prompt_losses"]
     assert pl0["noise_scale"] == 0.0 and pl0["stage"]["eval_frames"] == st["eval_frames"]
     assert pl0["stage"]["base_loss"] != pytest.approx(st["base_loss"], rel=1e-3)
+    # the sampled chunk's error instead of the flow loss: recorded, on the same frames, another loss
+    main([*argv, "--data", str(DATA), "--episodes", "0", "2", "--objective", "chunk", "--out", str(out)])
+    plc = json.loads(out.read_text())["prompt_losses"]
+    assert plc["objective"] == "chunk" and plc["stage"]["eval_frames"] == st["eval_frames"]
+    assert plc["stage"]["base_loss"] != pytest.approx(st["base_loss"], rel=1e-3)
     with pytest.raises(SystemExit):  # --data without --policy: one line, exit 2
         main(["diagnose", "--library", str(root / "memory"), "--data", str(DATA)])
 

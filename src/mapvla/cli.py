@@ -360,7 +360,10 @@ def cmd_diagnose(a: argparse.Namespace) -> None:
         ds = _open_dataset(a.data)
         ids = list(a.episodes) if a.episodes else list(ds.episode_indices)
         eps = [ds.episode(i, images=True, resize=policy.frame_transform()) for i in ids]
-        losses = prompt_losses_on_demos(policy, lib, eps, noise_scale=a.noise_scale)
+        # by default what the prompts were tuned on: at noise scale 0 the flow loss is degenerate (x_tau reveals
+        # the target), so a chunk-tuned library is measured on its chunks
+        objective = a.objective or str((lib.settings.get("tune") or {}).get("objective", "flow"))
+        losses = prompt_losses_on_demos(policy, lib, eps, noise_scale=a.noise_scale, objective=objective)
         out["prompt_losses"] = dict(losses, dataset=str(a.data))
         if a.chunk_choice:
             from mapvla.experiments.chunk_choice import chunk_choice_markdown, chunk_choice_on_demos
@@ -571,6 +574,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["base", "universal", "task", "stage", "mapvla"],
     )
     s.add_argument("--perturbations", nargs="+", default=["none"])
+    from mapvla.offline.tuning import OBJECTIVES
     from mapvla.online.augmented import FIRST_PASS, NOISE, NORMALIZE, PROMPTS
 
     s.add_argument("--temperature", type=float, default=1.0, help="ensembling temperature (mapvla; paper: 1)")
@@ -731,6 +735,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=1.0,
         help="the policy's flow noise multiplied by this, in the prompts' losses (--data) and in --chunk-choice's "
         "samples (1: its own sampler; 0: none; a library tuned at S is measured at S)",
+    )
+    s.add_argument(
+        "--objective",
+        choices=OBJECTIVES,
+        default=None,
+        help="the prompts' losses (--data): flow (the flow-matching loss) or chunk (the squared error of the "
+        "sampled chunk); default: the objective the library's prompts were tuned with",
     )
     s.set_defaults(func=cmd_diagnose)
     return p

@@ -146,13 +146,16 @@ def prompt_losses_on_demos(
     seed: int = 123,
     resamples: int = 2000,
     noise_scale: float = 1.0,
+    objective: str = "flow",
 ) -> dict:
     """The flow-matching loss of the library's prompts against the base's on ``episodes`` (loaded with images),
     with the same fixed noise and flow time for both (the noise times ``noise_scale``: a library tuned at a
-    scale is measured at it). Each episode is labelled with stages by alignment to its
-    task's reference (found by task identity). Per granularity: frame means, the relative change with a 95%
-    bootstrap interval over episodes (frames of one episode are not independent), how many prompts are below
-    the base; for stage prompts also the change per task."""
+    scale is measured at it); with ``objective="chunk"`` the squared error of the chunk the sampler returns
+    instead (what a prompt tuned with that objective was fitted to). Each episode is labelled with stages by
+    alignment to its task's reference (found by task identity). Per granularity: frame means, the relative
+    change with a 95% bootstrap interval over episodes (frames of one episode are not independent), how many
+    prompts are below the base, and the change per task (a prompt shared by tasks can help some and hurt
+    others)."""
     from mapvla.data.frames import FrameSet
     from mapvla.offline.build import MemoryConfig, label_heldout
     from mapvla.offline.tuning import FixedEval
@@ -165,10 +168,20 @@ def prompt_losses_on_demos(
     out: dict = {"episodes": [int(e.episode_index) for e in episodes], "frames": len(frames)}
     if noise_scale != 1.0:  # absent at the default, so earlier files read the same
         out["noise_scale"] = float(noise_scale)
+    if objective != "flow":  # likewise
+        out["objective"] = objective
     for g in [g for g in ("stage", "task", "universal") if g in library.prompts]:
         lay = library.layout(g)
         ev = FixedEval(
-            policy, frames, lay.index(task_pos, stage), lay.num_prompts, caps[g], draws, seed, noise_scale=noise_scale
+            policy,
+            frames,
+            lay.index(task_pos, stage),
+            lay.num_prompts,
+            caps[g],
+            draws,
+            seed,
+            noise_scale=noise_scale,
+            objective=objective,
         )
         prompted, base = ev.frame_losses(library.prompts[g]), ev.base
         ep = frames.episode[ev.idx]
@@ -185,12 +198,11 @@ def prompt_losses_on_demos(
             "prompts_evaluated": int(ok.sum()),
             "prompts_below_base": int(np.sum(pp[ok] < pb[ok])),
         }
-        if g == "stage":
-            rec["per_task"] = {
-                library.tasks[t].key: float(prompted[m].mean() / base[m].mean() - 1)
-                for t in range(len(library.tasks))
-                if (m := task_pos[ev.idx] == t).any()
-            }
+        rec["per_task"] = {
+            library.tasks[t].key: float(prompted[m].mean() / base[m].mean() - 1)
+            for t in range(len(library.tasks))
+            if (m := task_pos[ev.idx] == t).any()
+        }
         out[g] = rec
     return out
 
