@@ -91,6 +91,9 @@ def test_prompt_losses_on_demonstrations(pipeline, tmp_path):
     plc = json.loads(out.read_text())["prompt_losses"]
     assert plc["objective"] == "chunk" and plc["stage"]["eval_frames"] == st["eval_frames"]
     assert plc["stage"]["base_loss"] != pytest.approx(st["base_loss"], rel=1e-3)
+    main([*argv, "--data", str(DATA), "--episodes", "0", "--granularities", "universal", "--out", str(out)])
+    plu = json.loads(out.read_text())["prompt_losses"]
+    assert "universal" in plu and "stage" not in plu and "task" not in plu
     with pytest.raises(SystemExit):  # --data without --policy: one line, exit 2
         main(["diagnose", "--library", str(root / "memory"), "--data", str(DATA)])
 

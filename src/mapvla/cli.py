@@ -363,7 +363,9 @@ def cmd_diagnose(a: argparse.Namespace) -> None:
         # by default what the prompts were tuned on: at noise scale 0 the flow loss is degenerate (x_tau reveals
         # the target), so a chunk-tuned library is measured on its chunks
         objective = a.objective or str((lib.settings.get("tune") or {}).get("objective", "flow"))
-        losses = prompt_losses_on_demos(policy, lib, eps, noise_scale=a.noise_scale, objective=objective)
+        losses = prompt_losses_on_demos(
+            policy, lib, eps, noise_scale=a.noise_scale, objective=objective, granularities=tuple(a.granularities)
+        )
         out["prompt_losses"] = dict(losses, dataset=str(a.data))
         if a.chunk_choice:
             from mapvla.experiments.chunk_choice import chunk_choice_markdown, chunk_choice_on_demos
@@ -742,6 +744,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="the prompts' losses (--data): flow (the flow-matching loss) or chunk (the squared error of the "
         "sampled chunk); default: the objective the library's prompts were tuned with",
+    )
+    s.add_argument(
+        "--granularities",
+        nargs="+",
+        choices=("universal", "task", "stage"),
+        default=["universal", "task", "stage"],
+        help="the prompts' losses (--data): only these granularities (default: all the library has)",
     )
     s.set_defaults(func=cmd_diagnose)
     return p

@@ -147,6 +147,7 @@ def prompt_losses_on_demos(
     resamples: int = 2000,
     noise_scale: float = 1.0,
     objective: str = "flow",
+    granularities: tuple[str, ...] = ("stage", "task", "universal"),
 ) -> dict:
     """The flow-matching loss of the library's prompts against the base's on ``episodes`` (loaded with images),
     with the same fixed noise and flow time for both (the noise times ``noise_scale``: a library tuned at a
@@ -155,12 +156,14 @@ def prompt_losses_on_demos(
     alignment to its task's reference (found by task identity). Per granularity: frame means, the relative
     change with a 95% bootstrap interval over episodes (frames of one episode are not independent), how many
     prompts are below the base, and the change per task (a prompt shared by tasks can help some and hurt
-    others)."""
+    others). ``granularities`` limits the measurement to those the library has."""
     from mapvla.data.frames import FrameSet
     from mapvla.offline.build import MemoryConfig, label_heldout
     from mapvla.offline.tuning import FixedEval
 
     caps = {**PROMPT_LOSS_FRAMES, **(per_prompt or {})}
+    if objective == "chunk" and noise_scale == 0:
+        draws = 1  # the sampler starts at the prior's mean and has no flow time: every draw is the same chunk
     pos, labels = label_heldout(library.tasks, episodes, MemoryConfig())
     frames = FrameSet.from_episodes(episodes, cameras=policy.config.cameras, resize=policy.frame_transform())
     task_pos, stage = pos[frames.episode], np.concatenate(labels)
@@ -170,7 +173,7 @@ def prompt_losses_on_demos(
         out["noise_scale"] = float(noise_scale)
     if objective != "flow":  # likewise
         out["objective"] = objective
-    for g in [g for g in ("stage", "task", "universal") if g in library.prompts]:
+    for g in [g for g in ("stage", "task", "universal") if g in library.prompts and g in granularities]:
         lay = library.layout(g)
         ev = FixedEval(
             policy,
