@@ -432,3 +432,75 @@ print(c(e + g, 'base+ns0', 'universal+c2f0+ns0').to_dict())"
 mapvla evaluate --policy artifacts/pi0tiny-libero10x16/checkpoint --library $C --protocol.tasks 0 1 2 3 4 5 6 7 8 9 \
   --protocol.first_trial 40 --protocol.trials 1 --protocol.seeds 8 --workers 2 --out runs/l10/eval/seedcheck \
   --noise-scale 0 --modes base
+
+# 2026-12-24, 21:12-23:50 UTC (the same family-26 EPYC; times in runs/s30.times): the universal rung at S = 0
+# retuned. The dataset rebuilt (75 min on 2 workers; a fresh-clone test run on the same cores for its first 11 min;
+# every episode's arrays match the manifest, the video bytes do not):
+export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 MUJOCO_GL=egl
+mapvla collect --tasks 0 1 2 3 4 5 6 7 8 9 --demos-per-task 16 --workers 2 --out runs/data/libero10 --no-progress
+python scripts/dataset_manifest.py runs/data/libero10 artifacts/data/libero10-16-epyc.manifest.json --verify
+# two universal-only prompts, c2f0's settings but batches balanced over tasks (--memory.tune.balance task), each
+# kept at its lowest held-out chunk error over 1024 frames (select heldout, every 50 steps); the second with every
+# prompt token bounded to 5% of the base token's norm (the language tokens: c2f0's universal moves them by 19%).
+# Both at once, 1 thread each (22:33-22:43); committed as artifacts/memory-libero10x16-u-task{,-b05}
+U="--policy artifacts/pi0tiny-libero10x16/checkpoint --data runs/data/libero10 --holdout-per-task 2
+  --memory.granularities universal --memory.tune.steps 500 --memory.tune.select heldout --memory.tune.lr 3e-4
+  --memory.tune.eval_every 50 --memory.tune.eval_frames 1024 --memory.tune.num_threads 1 --memory.tune.noise_scale 0
+  --memory.tune.objective chunk --memory.tune.flow_samples 1 --memory.tune.eval_flow_samples 1 --memory.tune.balance task"
+mapvla build-memory $U --out runs/l10/memory-u-task
+mapvla build-memory $U --memory.tune.prompt_bound 0.05 --out runs/l10/memory-u-task-b05
+# each universal prompt per task on the 20 held-out demos, chunk error at S = 0 (22:43-22:46)
+H="14 15 30 31 46 47 62 63 78 79 94 95 110 111 126 127 142 143 158 159"
+O=results/libero10x16/lr3e-4/universal-retune
+for v in u-task u-task-b05; do
+  mapvla diagnose --library artifacts/memory-libero10x16-$v --policy artifacts/pi0tiny-libero10x16/checkpoint \
+    --data runs/data/libero10 --episodes $H --noise-scale 0 --granularities universal --out $O/${v}_heldout.json
+done
+mapvla diagnose --library $C --policy artifacts/pi0tiny-libero10x16/checkpoint --data runs/data/libero10 \
+  --episodes $H --noise-scale 0 --granularities universal --out $O/c2f0_heldout.json
+# the rule, written at 22:37 before either was measured ($B/universal-retune/rule.txt): roll out the one whose largest per-task
+# increase is smaller (u-task-b05: +0.8% against +2.4%). Closed loop into copies of eval-b (init 0-19) and gated-30
+# (30-39), where the base and c2f0's universal prompt ran (2 workers, nice 5, cores otherwise idle but for edits)
+A="--policy artifacts/pi0tiny-libero10x16/checkpoint --library artifacts/memory-libero10x16-u-task-b05 --tag ub05
+  --modes universal --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.seeds 7 --workers 2 --noise-scale 0"
+mapvla evaluate $A --protocol.first_trial 0 --protocol.trials 20 --out runs/l10/eval/eval-b     # 22:46-23:24
+mapvla evaluate $A --protocol.first_trial 30 --protocol.trials 10 --out runs/l10/eval/gated-30b  # 23:25-23:54
+# (a fresh-clone `bash scripts/test.sh` shared the cores with the 30-39 rollouts); episodes.jsonl and protocol.json
+# copied back to $B/eval-b and $B/gated-30. The init 0-19 ladder (universal-retune/ladder_0-19.md):
+python - <<'PY' > $B/universal-retune/ladder_0-19.md
+import json
+from mapvla.eval.stats import compare_variants as c
+from mapvla.experiments.screen import compose_gated_arm
+B = 'results/libero10x16/lr3e-4'
+rd = lambda p: [json.loads(l) for l in open(p)]
+g = json.load(open('artifacts/memory-libero10x16-c2f-chunk0-gated/library.json'))
+ids = {t['key']: t['task_id'] for t in g['tasks']}; gate = g['settings']['gate']
+e = [x for x in rd(f'{B}/eval-b/episodes.jsonl') if x['trial'] < 20]
+r = [x for x in e if x['variant'] in ('base+ns0', 'universal+c2f0+ns0', 'universal+ub05+ns0')]
+for lvl in ('task', 'stage', 'mapvla'):
+    r += compose_gated_arm(e, gate, lvl, lvl + '+c2f0+ns0', lvl + '+gate+ns0', ids, name=lvl + '+gated')[0]
+def show(label, rec, a, b):
+    x = c(rec, a, b); n = x.pairs
+    print(f'| {label} | {n} | {round(x.variant_success*n)} vs {round(x.baseline_success*n)} | '
+          f'{100*x.difference:+.1f} [{100*x.ci_low:+.1f}, {100*x.ci_high:+.1f}] | {x.improved} / {x.worsened} | {x.mcnemar_p:.2g} |')
+print('| comparison (init 0-19, S = 0, seed 7) | pairs | success | difference [95% paired bootstrap] | better / worse | McNemar p |\n|---|---|---|---|---|---|')
+show('retuned universal (u-task-b05) vs base', r, 'base+ns0', 'universal+ub05+ns0')
+show('retuned vs c2f0 universal', r, 'universal+c2f0+ns0', 'universal+ub05+ns0')
+show('c2f0 universal vs base', r, 'base+ns0', 'universal+c2f0+ns0')
+show('gated task vs retuned universal', r, 'universal+ub05+ns0', 'task+gated')
+show('gated stage vs gated task', r, 'task+gated', 'stage+gated')
+show('gated MAP-VLA vs gated stage', r, 'stage+gated', 'mapvla+gated')
+show('gated MAP-VLA vs base', r, 'base+ns0', 'mapvla+gated')
+import collections
+pt = collections.defaultdict(lambda: collections.Counter())
+for x in r:
+    pt[x['variant']][x['task']] += x['success']
+print()
+for v in ('base+ns0', 'universal+c2f0+ns0', 'universal+ub05+ns0', 'task+gated', 'stage+gated', 'mapvla+gated'):
+    print(f'- {v}: ' + ' '.join(str(pt[v][t]) for t in range(10)) + f' (total {sum(pt[v].values())})')
+PY
+# 30-39 and both blocks (23:55)
+python scripts/pool_blocks.py $B/gated-30 --pairs base+ns0:universal+ub05+ns0 universal+gate+ns0:universal+ub05+ns0 \
+  universal+ub05+ns0:task+gate+ns0 --markdown $B/universal-retune/ladder_30-39.md --json $B/universal-retune/ladder_30-39.json
+python scripts/pool_blocks.py $B/eval-b $B/gated-30 --pairs base+ns0:universal+ub05+ns0 \
+  --markdown $B/universal-retune/pooled_300.md --json $B/universal-retune/pooled_300.json
