@@ -6,8 +6,11 @@ changed the prompts (:func:`mapvla.experiments.screen.compose_gated_arm`):
         --gated artifacts/memory-libero10x16-c2f-chunk0-gated --source-tag c2f0 --gated-tag gate --suffix +ns0 \\
         --init 0 19 --markdown results/.../gated_ladder.md
 
-Every comparison is paired on (task, init state, seed); the repeat check counts, on tasks the gate left alone
-but the gated variant also ran, how often the two variants' episodes agree.
+Several folders pool their episodes (blocks of other init states; an episode in two folders is refused).
+``--universal NAME`` puts another variant on the universal rung (a universal prompt tuned apart and rolled out
+beside the ladder) in place of the gated library's own. Every comparison is paired on (task, init state,
+seed); the repeat check counts, on tasks the gate left alone but the gated variant also ran, how often the two
+variants' episodes agree. Below the table: every arm's successes per task.
 """
 
 from __future__ import annotations
@@ -31,12 +34,13 @@ def _pts(x: float) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("folder", type=Path, help="evaluation folder (episodes.jsonl)")
+    p.add_argument("folders", type=Path, nargs="+", help="evaluation folders (episodes.jsonl), pooled")
     p.add_argument("--gated", type=Path, required=True, help="the gated library (its library.json holds the gate)")
     p.add_argument("--source-tag", required=True, help="--tag of the source library's variants (task+TAG...)")
     p.add_argument("--gated-tag", required=True, help="--tag of the gated library's variants")
     p.add_argument("--suffix", default="", help="what follows the tag in every name (e.g. +ns0)")
     p.add_argument("--base", default=None, help="the base variant (default: base + suffix)")
+    p.add_argument("--universal", default=None, help="the universal rung's variant (default: the gated one)")
     p.add_argument("--init", type=int, nargs=2, metavar=("FIRST", "LAST"), help="only these init states")
     p.add_argument("--json", type=Path)
     p.add_argument("--markdown", type=Path)
@@ -47,7 +51,18 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, KeyError, json.JSONDecodeError) as e:
         p.error(f"--gated {a.gated}: not a gated library ({e})")
     ids = {t["key"]: int(t["task_id"]) for t in tasks}
-    eps = read_episodes(a.folder / EPISODES)
+    eps, seen = [], {}
+    for folder in a.folders:
+        if not (folder / EPISODES).exists():
+            p.error(f"{folder}: no {EPISODES}")
+        for r in read_episodes(folder / EPISODES):
+            key = (r.get("variant"), r.get("task"), r.get("seed"), r.get("trial"))
+            if key in seen:
+                p.error(
+                    f"{folder}: episode {key} (variant, task, seed, trial) is also in {seen[key]}; pool disjoint ones"
+                )
+            seen[key] = folder
+            eps.append(r)
     if a.init:
         eps = [r for r in eps if a.init[0] <= int(r.get("init_state", r.get("trial"))) <= a.init[1]]
     base = a.base or f"base{a.suffix}"
@@ -63,6 +78,11 @@ def main(argv: list[str] | None = None) -> int:
             p.error(str(e))
         arms[lvl] = f"{lvl}+gated"
         records += composed
+    if a.universal is not None:
+        if not any(r.get("variant") == a.universal for r in eps):
+            p.error(f"--universal {a.universal}: no episodes of that variant in {[str(f) for f in a.folders]}")
+        arms["universal"] = a.universal
+        records += [r for r in eps if r.get("variant") == a.universal]
     records += [r for r in eps if r.get("variant") == src["task"]]
     pairs = [
         ("base", "universal"),
@@ -79,7 +99,9 @@ def main(argv: list[str] | None = None) -> int:
     c = compare_variants(records, src["task"], arms["task"])
     rows.append(("task, gated vs ungated", c))
     lines = [
-        f"Gated ladder, {a.folder}" + (f", init {a.init[0]}-{a.init[1]}" if a.init else "") + f" ({_dt.date.today()})",
+        f"Gated ladder, {', '.join(map(str, a.folders))}"
+        + (f", init {a.init[0]}-{a.init[1]}" if a.init else "")
+        + f" ({_dt.date.today()})",
         "",
         f"`python scripts/gated_ladder.py {' '.join(sys.argv[1:] if argv is None else argv)}`",
         "",
@@ -87,18 +109,19 @@ def main(argv: list[str] | None = None) -> int:
         "changed by the gate: "
         + "; ".join(f"{lvl}: {sorted(changed_tasks(gate, lvl)) or 'none'}" for lvl in ("universal", "task", "stage")),
         "",
-        "| comparison | pairs | success | difference [95% paired bootstrap] | McNemar p |",
-        "|---|---|---|---|---|",
+        "| comparison | pairs | success | difference [95% paired bootstrap] | better / worse | McNemar p |",
+        "|---|---|---|---|---|---|",
     ]
     out = []
     for label, c in rows:
         if c is None:
-            lines.append(f"| {label} | 0 | - | - | - |")
+            lines.append(f"| {label} | 0 | - | - | - | - |")
             continue
         n = c.pairs
         lines.append(
             f"| {label} | {n} | {round(c.variant_success * n)} vs {round(c.baseline_success * n)} | "
-            f"{_pts(c.difference)} [{_pts(c.ci_low)}, {_pts(c.ci_high)}] | {c.mcnemar_p:.2g} |"
+            f"{_pts(c.difference)} [{_pts(c.ci_low)}, {_pts(c.ci_high)}] | {c.improved} / {c.worsened} | "
+            f"{c.mcnemar_p:.2g} |"
         )
         out.append(dict(c.to_dict(), label=label))
     lines.append("")
@@ -109,12 +132,35 @@ def main(argv: list[str] | None = None) -> int:
             for k, v in checks.items()
         )  # fmt: skip
     )
+    per_task = {}
+    for name in dict.fromkeys([*arms.values(), src["task"]]):
+        counts: dict[int, list[int]] = {}
+        for r in records:
+            if r.get("variant") == name:
+                c = counts.setdefault(int(r["task"]), [0, 0])
+                c[0], c[1] = c[0] + bool(r.get("success")), c[1] + 1
+        per_task[name] = {t: counts[t] for t in sorted(counts)}
+    lines += ["", "successes per task (successes/episodes):"]
+    for name, counts in per_task.items():
+        total = [sum(v[0] for v in counts.values()), sum(v[1] for v in counts.values())]
+        cells = " ".join(f"{t}:{s}/{n}" for t, (s, n) in counts.items())
+        lines.append(f"- {name}: {cells} (total {total[0]}/{total[1]})")
     text = "\n".join(lines)
     print(text)
     if a.markdown:
         write_text(a.markdown, text + "\n")
     if a.json:
-        write_json(a.json, {"arms": arms, "rows": out, "repeat_check": checks, "gate": gate})
+        write_json(
+            a.json,
+            {
+                "folders": [str(f) for f in a.folders],
+                "arms": arms,
+                "rows": out,
+                "per_task": {k: {str(t): v for t, v in c.items()} for k, c in per_task.items()},
+                "repeat_check": checks,
+                "gate": gate,
+            },
+        )
     return 0
 
 

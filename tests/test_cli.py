@@ -288,3 +288,14 @@ def test_first_pass_prompted_is_a_variant_of_the_full_method_only(capsys):
         with pytest.raises(SystemExit):
             main(["evaluate", "--first-pass", "prompted", "--out", "x", *extra])
         assert message in capsys.readouterr().err
+
+
+def test_background_commands_can_run_without_progress_bars():
+    p = build_parser()
+    for argv in (
+        ["build-memory", "--policy", POLICY, "--data", "d", "--out", "o"],
+        ["evaluate", "--policy", POLICY, "--out", "o"],
+        ["collect", "--tasks", "0", "--out", "o"],
+    ):
+        assert p.parse_args(argv).no_progress is False
+        assert p.parse_args([*argv, "--no-progress"]).no_progress is True

@@ -170,6 +170,30 @@ def test_a_library_changed_in_place_is_refused(tmp_path):
     check([BASE, mine], out=out)
 
 
+def test_a_library_is_hashed_once_per_content(tmp_path, monkeypatch):
+    import shutil
+
+    import mapvla.offline.library as library
+    from mapvla.offline.library import MemoryLibrary
+
+    lib = tmp_path / "lib"
+    shutil.copytree(LIBRARY, lib)
+    calls = []
+    real = library.library_digest
+    monkeypatch.setattr(library, "library_digest", lambda p: calls.append(p) or real(p))
+    variants = [Variant(m, POLICY, m, str(lib)) for m in ("task", "stage", "mapvla")]
+    out = tmp_path / "eval"
+    _folder_with_one_episode(out, Protocol(tasks=(5, 6)), variants=(BASE, *variants))
+    check([BASE, *variants], out=out)
+    assert len(calls) == 1  # three variants, a protocol write and a folder check: one read of the files
+    edited = MemoryLibrary.load(lib)
+    edited.prompts["stage"] = edited.prompts["stage"] + 1.0
+    edited.save(lib)
+    with pytest.raises(EvaluationError, match="other content at library"):
+        check([BASE, *variants], out=out)
+    assert len(calls) == 2  # changed files are hashed again
+
+
 def test_protocol_json_of_an_older_run_is_understood(tmp_path):
     from dataclasses import asdict
 

@@ -314,3 +314,30 @@ def test_gated_ladder_script(saved, tmp_path, capsys):
     assert "changed by the gate: universal: none; task: ['libero_10/1']; stage: none" in out
     rows = json.loads((tmp_path / "l.json").read_text())["rows"]
     assert rows[0]["label"] == "universal vs base" and rows[0]["pairs"] == 30
+    assert "- task+gated: 0:6/10 1:6/10 2:6/10 (total 18/30)" in out
+    # the same episodes split over two folders pool to the same ladder; an episode in both is refused
+    lo, hi = tmp_path / "lo", tmp_path / "hi"
+    lines = (folder / "episodes.jsonl").read_text().splitlines()
+    for d, keep in ((lo, lambda r: r["trial"] < 4), (hi, lambda r: r["trial"] >= 4)):
+        d.mkdir()
+        (d / "episodes.jsonl").write_text("\n".join(x for x in lines if keep(json.loads(x))) + "\n")
+    assert script.main([str(lo), str(hi), *args[1:], "--json", str(tmp_path / "p.json")]) == 0
+    pooled = json.loads((tmp_path / "p.json").read_text())
+    assert [r["difference"] for r in pooled["rows"]] == [r["difference"] for r in rows]
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        script.main([str(lo), str(folder), *args[1:]])
+    assert "is also in" in capsys.readouterr().err
+    # another variant on the universal rung: the task rung is measured against it
+    for d, trials in ((lo, range(4)), (hi, range(4, 10))):
+        with open(d / "episodes.jsonl", "a") as f:
+            for t in range(3):
+                for i in trials:
+                    rec = {"variant": "universal+u", "task": t, "trial": i, "seed": 7, "success": i < 5}
+                    f.write(json.dumps(rec) + "\n")
+    assert script.main([str(lo), str(hi), *args[1:], "--universal", "universal+u"]) == 0
+    out = capsys.readouterr().out
+    assert "| universal vs base | 30 | 15 vs 15 | +0.0" in out and "| task vs universal | 30 | 18 vs 15 | +10.0" in out
+    with pytest.raises(SystemExit):
+        script.main([str(lo), *args[1:], "--universal", "universal+none"])
+    assert "no episodes of that variant" in capsys.readouterr().err

@@ -363,6 +363,32 @@ def test_a_prompt_tuned_on_the_sampled_chunk_lowers_that_chunk_error(policy, tin
     assert res.eval_log[0]["base_loss"] != pytest.approx(logged_base("flow"), rel=1e-2)
 
 
+def test_the_chunk_at_noise_scale_zero_is_measured_once(policy, tiny_frames):
+    """At S = 0 the sampler's chunk does not depend on the draw: a fixed evaluation keeps one draw, and its
+    losses are the brute-force error of that one sampled chunk (what the mean over any number of draws is)."""
+    from mapvla.offline.tuning import FixedEval
+
+    freeze(policy)
+    rows = np.zeros(len(tiny_frames), dtype=np.int64)
+    ev = FixedEval(policy, tiny_frames, rows, 1, per_prompt=5, draws=3, seed=5, noise_scale=0.0, objective="chunk")
+    assert ev.noise.shape[0] == 1 and ev.tau.shape[0] == 1
+    b = tiny_frames.batch(ev.idx, policy.action_horizon)
+    inp = policy.prepare_arrays(b["images"], b["states"], b["instructions"])
+    norm = policy.action_norm.normalize
+    with torch.no_grad():
+        pre = policy.embed_prefix(inp)
+        errs = []
+        for _ in range(3):  # three zero-noise draws: the same chunk every time
+            chunk = policy.sample_actions(pre, inp, torch.zeros_like(b["actions"]))
+            err = (norm(chunk) - norm(b["actions"])).pow(2).mean(-1)
+            m = b["action_mask"].float()
+            errs.append(((err * m).sum(-1) / m.sum(-1)).numpy())
+    np.testing.assert_allclose(ev.base, np.mean(errs, axis=0), rtol=1e-4, atol=1e-6)
+    # the flow loss keeps every draw (its flow time differs between them)
+    flow = FixedEval(policy, tiny_frames, rows, 1, per_prompt=5, draws=3, seed=5, noise_scale=0.0)
+    assert flow.noise.shape[0] == 3
+
+
 def test_the_chunk_objective_needs_a_policy_that_offers_it(policy, tiny_frames):
     class NoChunk:
         def __getattr__(self, name):

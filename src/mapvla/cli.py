@@ -95,7 +95,9 @@ def cmd_build_memory(a: argparse.Namespace) -> None:
     episodes = [ds.episode(i, images=True, resize=fr) for i in split.train_ids]
     heldout = [ds.episode(i, images=True, resize=fr) for i in split.heldout_ids]
     settings = {"dataset": str(a.data), "command": a.command_line, "split": split.to_dict()}
-    lib = build_memory(policy, episodes, a.out, mcfg, extra_settings=settings, heldout=heldout or None)
+    lib = build_memory(
+        policy, episodes, a.out, mcfg, extra_settings=settings, heldout=heldout or None, progress=not a.no_progress
+    )
     print(
         f"memory library: {a.out} ({len(lib.tasks)} tasks, prompts: "
         + ", ".join(f"{g} {tuple(p.shape)}" for g, p in lib.prompts.items())
@@ -278,6 +280,7 @@ def cmd_evaluate(a: argparse.Namespace) -> None:
         ray_address=a.ray_address,
         retries=a.retries,
         device=device,
+        progress=not a.no_progress,
     )
     from mapvla.eval.stats import wilson
 
@@ -561,6 +564,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--holdout-per-task", type=int, default=4, help="last N demos of each task held out of tuning (its eval)"
     )
     s.add_argument("--device", default="cpu", help="torch device for the policy: cpu (default), cuda[:N], mps, auto")
+    s.add_argument("--no-progress", action="store_true", help="no progress bars (logs of background runs)")
     from mapvla.offline.build import MemoryConfig
 
     add_dataclass_args(s, MemoryConfig, "memory")
@@ -637,6 +641,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--device", default="cpu", help="torch device of every worker's policy: cpu (default), cuda[:N], mps, auto"
     )
     s.add_argument("--out", required=True, help="evaluation folder (episodes.jsonl is appended to)")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar (logs of background runs)")
     from mapvla.eval.runner import Protocol
 
     add_dataclass_args(s, Protocol, "protocol")

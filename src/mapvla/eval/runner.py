@@ -388,14 +388,24 @@ def _check_folder(out: Path, variants: Sequence[Variant], protocol: Protocol) ->
 def _library_digest(v: Variant) -> str | None:
     """The content digest of a variant's library (None without one, through a server, or if unreadable: the
     library checks name that problem)."""
-    from mapvla.offline.library import library_digest
+    from mapvla.offline.library import ARRAYS, MANIFEST, library_digest
 
     if v.library is None or v.server is not None or v.mode == "base":
         return None
     try:
-        return library_digest(v.library)
+        # several variants of one library, and the folder check then the protocol write of one request, all
+        # ask for it: hash a library once while its files are unchanged (inode, size, modification time)
+        files = [(n, os.stat(Path(v.library) / n)) for n in (ARRAYS, MANIFEST)]
+        stamp = tuple((n, st.st_ino, st.st_size, st.st_mtime_ns) for n, st in files)
+        key = (str(Path(v.library).resolve()), stamp)
+        if key not in _DIGESTS:
+            _DIGESTS[key] = library_digest(v.library)
+        return _DIGESTS[key]
     except OSError:
         return None
+
+
+_DIGESTS: dict[tuple, str] = {}
 
 
 def _write_protocol(out: Path, variants: Sequence[Variant], protocol: Protocol) -> None:

@@ -162,8 +162,6 @@ def prompt_losses_on_demos(
     from mapvla.offline.tuning import FixedEval
 
     caps = {**PROMPT_LOSS_FRAMES, **(per_prompt or {})}
-    if objective == "chunk" and noise_scale == 0:
-        draws = 1  # the sampler starts at the prior's mean and has no flow time: every draw is the same chunk
     pos, labels = label_heldout(library.tasks, episodes, MemoryConfig())
     frames = FrameSet.from_episodes(episodes, cameras=policy.config.cameras, resize=policy.frame_transform())
     task_pos, stage = pos[frames.episode], np.concatenate(labels)

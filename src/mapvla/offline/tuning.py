@@ -226,6 +226,10 @@ class FixedEval:
         noise_scale: float = 1.0,
         objective: str = "flow",
     ):
+        if objective == "chunk" and noise_scale == 0:
+            # the sampler starts at the prior's mean and never reads the flow time: every draw is the same
+            # chunk, so one draw gives the same mean loss at a fraction of the work
+            draws = 1
         rows = np.asarray(rows, dtype=np.int64)
         picks = []
         for p in range(num_prompts):
