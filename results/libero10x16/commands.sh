@@ -504,3 +504,18 @@ python scripts/pool_blocks.py $B/gated-30 --pairs base+ns0:universal+ub05+ns0 un
   universal+ub05+ns0:task+gate+ns0 --markdown $B/universal-retune/ladder_30-39.md --json $B/universal-retune/ladder_30-39.json
 python scripts/pool_blocks.py $B/eval-b $B/gated-30 --pairs base+ns0:universal+ub05+ns0 \
   --markdown $B/universal-retune/pooled_300.md --json $B/universal-retune/pooled_300.json
+
+# 2026-12-25, 00:09- UTC (the same family-26 EPYC; runs/s31_*.sh; times in runs/s31.times): one coarse-to-fine
+# tuning run for the whole ladder, started from u-task-b05's settings, and a check that eval-b's pairs are exact.
+# The rule (written 00:09 and 00:31, before this library was measured): $B/one-chain/rule.txt.
+# The chain: u-task-b05's flags for every granularity, task and stage prompts started at the coarser prompt
+# (1 thread, 00:09-; its universal prompt came out bit-identical to u-task-b05's: same seed and settings)
+mapvla build-memory --policy artifacts/pi0tiny-libero10x16/checkpoint --data runs/data/libero10 --holdout-per-task 2 \
+  --memory.granularities universal task stage --memory.prompt_init coarser --memory.tune.steps 500 \
+  --memory.tune.select heldout --memory.tune.lr 3e-4 --memory.tune.eval_every 50 --memory.tune.eval_frames 1024 \
+  --memory.tune.num_threads 1 --memory.tune.noise_scale 0 --memory.tune.objective chunk --memory.tune.flow_samples 1 \
+  --memory.tune.eval_flow_samples 1 --memory.tune.balance task --memory.tune.prompt_bound 0.05 --out runs/l10/memory-c2f-b05
+# beside it (1 worker, 00:09-00:29): eval-b's base+ns0 arm on init 0-4 rerun under the current kernel label; every
+# one of the 50 episodes is the same to the last chunk sum ($B/kernel-recheck/summary.md)
+mapvla evaluate --policy artifacts/pi0tiny-libero10x16/checkpoint --modes base --protocol.tasks 0 1 2 3 4 5 6 7 8 9 \
+  --protocol.first_trial 0 --protocol.trials 5 --protocol.seeds 7 --workers 1 --noise-scale 0 --out runs/l10/eval/recheck-b
