@@ -299,3 +299,20 @@ def test_background_commands_can_run_without_progress_bars():
     ):
         assert p.parse_args(argv).no_progress is False
         assert p.parse_args([*argv, "--no-progress"]).no_progress is True
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--memory.bound_granularities", "universal"], "MemoryConfig.bound_granularities needs a bound"),
+        (["--memory.window", "0"], "window must be >= 1, got 0"),
+    ],
+)
+def test_a_bad_memory_option_is_one_line_before_any_work(extra, message, tmp_path, capsys):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as e:
+        main(["build-memory", "--policy", POLICY, "--data", "nowhere", "--out", str(out), *extra])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"mapvla build-memory: error: {message}") and "\n" not in err
+    assert not out.exists()

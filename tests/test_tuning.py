@@ -500,6 +500,33 @@ def test_build_coarse_to_fine_chains_the_granularities(policy, tmp_path):
         MemoryConfig(prompt_init="parent")
 
 
+def test_a_bound_on_some_granularities_leaves_the_others_free(policy, tmp_path):
+    import json
+
+    from conftest import synthetic_episodes
+    from mapvla.offline.build import MemoryConfig, build_memory
+    from mapvla.offline.tuning import token_norms
+
+    eps = synthetic_episodes(n_episodes=4)
+    tune = TuneConfig(steps=12, batch_size=8, warmup_steps=1, lr=0.2, prompt_bound=0.02)
+    cfg = MemoryConfig(epsilon=0.05, window=4, tune=tune, prompt_init="coarser", bound_granularities=("universal",))
+    lib = build_memory(policy, eps, tmp_path, cfg, progress=False)
+    frames = FrameSet.from_episodes(eps, cameras=policy.config.cameras, resize=policy.frame_transform())
+    limit = torch.from_numpy(0.02 * token_norms(None, policy, frames))
+    uni = lib.prompts["universal"][0].norm(dim=-1)
+    assert torch.all(uni <= limit + 1e-6) and torch.any(uni > 0.9 * limit)  # bounded, and the bound active
+    for g in ("task", "stage"):  # started at the bounded prompt, then free to leave the ball
+        assert torch.any(lib.prompts[g].norm(dim=-1) > limit + 1e-3), g
+    log = json.loads((tmp_path / "tuning_log.json").read_text())
+    assert [log[g]["prompt_bound"] for g in ("universal", "task", "stage")] == [0.02, 0.0, 0.0]
+    settings = json.loads((tmp_path / "library.json").read_text())["settings"]
+    assert settings["bound_granularities"] == ["universal"] and settings["tune"]["prompt_bound"] == 0.02
+    with pytest.raises(ValueError, match=r"bound_granularities names \['task'\], not among"):
+        MemoryConfig(granularities=("universal",), bound_granularities=("task",), tune=tune)
+    with pytest.raises(ValueError, match="bound_granularities needs a bound"):
+        MemoryConfig(bound_granularities=("universal",))
+
+
 def test_task_balanced_batches_draw_tasks_then_their_groups_uniformly():
     """balance='task': tasks uniformly whatever their number of groups, then groups uniformly within a task."""
     from mapvla.offline.tuning import _Sampler

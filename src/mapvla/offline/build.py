@@ -55,17 +55,38 @@ class MemoryConfig:
     # granularities tuned coarse to fine, a task prompt starting at the universal one and a stage prompt at its
     # task's, so a stage, with its few frames, only learns what its task's prompt has not)
     prompt_init: str = "zero"
+    # the granularities ``tune.prompt_bound`` applies to (empty: every one). A universal prompt serves every
+    # task and must not move the instruction far; a stage prompt may need to: bound the first, free the others
+    bound_granularities: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        # InputError (a ValueError): the command line answers a bad --memory.* option in one line
         bad = [g for g in self.granularities if g not in GRANULARITIES]
         if bad:
-            raise ValueError(f"unknown prompt granularities {bad}; choose from {GRANULARITIES}")
+            raise InputError(f"unknown prompt granularities {bad}; choose from {GRANULARITIES}")
+        bad = [g for g in self.bound_granularities if g not in self.granularities]
+        if bad:
+            raise InputError(
+                f"MemoryConfig.bound_granularities names {bad}, not among the tuned granularities {self.granularities}"
+            )
+        if self.bound_granularities and self.tune.prompt_bound <= 0:
+            raise InputError(
+                "MemoryConfig.bound_granularities needs a bound: set tune.prompt_bound > 0 (--memory.tune.prompt_bound)"
+            )
         if self.prompt_init not in PROMPT_INIT:
-            raise ValueError(f"MemoryConfig.prompt_init is {self.prompt_init!r}; choose one of {PROMPT_INIT}")
+            raise InputError(f"MemoryConfig.prompt_init is {self.prompt_init!r}; choose one of {PROMPT_INIT}")
         if self.epsilon <= 0:
-            raise ValueError(f"epsilon must be > 0, got {self.epsilon}")
+            raise InputError(f"epsilon must be > 0, got {self.epsilon}")
         if self.window < 1:
-            raise ValueError(f"window must be >= 1, got {self.window}")
+            raise InputError(f"window must be >= 1, got {self.window}")
+
+
+def prompt_bound_of(config: MemoryConfig, granularity: str) -> float:
+    """The norm bound of one granularity's prompts: ``tune.prompt_bound`` where ``bound_granularities`` is
+    empty or names it, else 0 (unbounded)."""
+    if config.bound_granularities and granularity not in config.bound_granularities:
+        return 0.0
+    return config.tune.prompt_bound
 
 
 def task_key(ep: Episode) -> str:
@@ -286,7 +307,7 @@ def build_memory(
         order.sort(key=GRANULARITIES.index)
     for g in order:
         lay = PromptLayout(g, stages_per_task)
-        tcfg = replace(config.tune, seed=granularity_seed(config.tune.seed, g))
+        tcfg = replace(config.tune, seed=granularity_seed(config.tune.seed, g), prompt_bound=prompt_bound_of(config, g))
         init = coarser_init(g, prompts, stages_per_task) if config.prompt_init == "coarser" else None
         res = tune_prompts(
             policy,
@@ -309,6 +330,7 @@ def build_memory(
         tune_log[g] = {
             "num_prompts": lay.num_prompts,
             "seed": tcfg.seed,
+            "prompt_bound": tcfg.prompt_bound,
             "seconds": round(res.seconds, 1),
             "log": res.log,
             "eval_log": res.eval_log,
@@ -323,6 +345,7 @@ def build_memory(
         "retrieval_features": config.retrieval_features.to_dict(),
         "window": config.window,
         "prompt_init": config.prompt_init,
+        **({"bound_granularities": list(config.bound_granularities)} if config.bound_granularities else {}),
         "horizon": policy.action_horizon,
         "state_layout": "eef_pos(3) axis_angle(3) gripper_qpos(2)",
         "tune": asdict(config.tune),
