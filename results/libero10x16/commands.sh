@@ -519,3 +519,60 @@ mapvla build-memory --policy artifacts/pi0tiny-libero10x16/checkpoint --data run
 # one of the 50 episodes is the same to the last chunk sum ($B/kernel-recheck/summary.md)
 mapvla evaluate --policy artifacts/pi0tiny-libero10x16/checkpoint --modes base --protocol.tasks 0 1 2 3 4 5 6 7 8 9 \
   --protocol.first_trial 0 --protocol.trials 5 --protocol.seeds 7 --workers 1 --noise-scale 0 --out runs/l10/eval/recheck-b
+# the rule's rollouts: the chain's task, stage and mapvla arms into a copy of gated-30 (init 30-39, 01:55 end), then
+# into gated-45 (45-49) beside base+ns0 and universal+ub05+ns0 (1 worker, 00:31-00:49); 2 workers, nice 5
+L="--policy artifacts/pi0tiny-libero10x16/checkpoint --library runs/l10/memory-c2f-b05 --tag c2fb05 --modes task stage mapvla
+  --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.seeds 7 --workers 2 --noise-scale 0 --no-progress"
+mapvla evaluate --policy artifacts/pi0tiny-libero10x16/checkpoint --library artifacts/memory-libero10x16-u-task-b05 --tag ub05 \
+  --modes universal --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.first_trial 45 --protocol.trials 5 --protocol.seeds 7 \
+  --workers 1 --noise-scale 0 --out runs/l10/eval/gated-45 --no-progress
+mapvla evaluate $L --protocol.first_trial 30 --protocol.trials 10 --out runs/l10/eval/gated-30b   # 00:49-01:55
+mapvla evaluate $L --protocol.first_trial 45 --protocol.trials 5 --out runs/l10/eval/gated-45     # 01:55-02:31
+# open loop (1 thread): the chain's prompts, and c2f0's task and stage prompts, on the 20 held-out demos
+mapvla diagnose --library runs/l10/memory-c2f-b05 --policy artifacts/pi0tiny-libero10x16/checkpoint --data runs/data/libero10 \
+  --episodes $H --noise-scale 0 --out $B/one-chain/c2f-b05_heldout.json
+mapvla diagnose --library $C --policy artifacts/pi0tiny-libero10x16/checkpoint --data runs/data/libero10 \
+  --episodes $H --noise-scale 0 --granularities task stage --out $B/one-chain/c2f0_heldout_task_stage.json
+# tables (episodes.jsonl and protocol.json copied back to $B/gated-30 and $B/gated-45 first; 02:33): the ladder per
+# block and pooled; successes per task ($B/one-chain/per_task.md, from the same records); the blend's two chunks
+R="base+ns0:universal+ub05+ns0 universal+ub05+ns0:task+c2fb05+ns0 task+c2fb05+ns0:stage+c2fb05+ns0
+  stage+c2fb05+ns0:mapvla+c2fb05+ns0 base+ns0:task+c2fb05+ns0 base+ns0:stage+c2fb05+ns0 base+ns0:mapvla+c2fb05+ns0"
+O=$B/one-chain
+python scripts/pool_blocks.py $B/gated-30 --pairs $R task+gate+ns0:task+c2fb05+ns0 stage+gate+ns0:stage+c2fb05+ns0 \
+  mapvla+gate+ns0:mapvla+c2fb05+ns0 --markdown $O/ladder_30-39.md --json $O/ladder_30-39.json
+python scripts/pool_blocks.py $B/gated-45 --pairs $R mapvla+gate+ns0:mapvla+c2fb05+ns0 \
+  --markdown $O/ladder_45-49.md --json $O/ladder_45-49.json
+python scripts/pool_blocks.py $B/gated-30 $B/gated-45 --pairs $R mapvla+gate+ns0:mapvla+c2fb05+ns0 \
+  --markdown $O/ladder_pooled.md --json $O/ladder_pooled.json
+python scripts/pool_blocks.py $B/eval-b $B/gated-30 $B/gated-45 --pairs base+ns0:universal+ub05+ns0 \
+  --markdown $B/universal-retune/pooled_350.md --json $B/universal-retune/pooled_350.json
+python - <<'PY' > $O/per_task.md
+import json, collections
+print('successes per task (tasks 0-9) and in all, S = 0, seed 7\n')
+for f, lo, hi in (('results/libero10x16/lr3e-4/gated-30', 30, 39), ('results/libero10x16/lr3e-4/gated-45', 45, 49)):
+    e = [json.loads(l) for l in open(f + '/episodes.jsonl')]
+    pt = collections.defaultdict(collections.Counter); n = collections.Counter()
+    for x in e:
+        pt[x['variant']][x['task']] += bool(x['success']); n[x['variant']] += 1
+    print(f'init {lo}-{hi}:\n')
+    for v in ('base+ns0', 'universal+ub05+ns0', 'task+c2fb05+ns0', 'stage+c2fb05+ns0', 'mapvla+c2fb05+ns0',
+              'task+gate+ns0', 'stage+gate+ns0', 'mapvla+gate+ns0'):
+        if n[v]:
+            print(f'- {v}: ' + ' '.join(str(pt[v][t]) for t in range(10)) + f' ({sum(pt[v].values())} of {n[v]})')
+    print()
+PY
+python - <<'PY' > $B/one-chain/blend.md
+import json, numpy as np
+e = [json.loads(l) for l in open('results/libero10x16/lr3e-4/gated-30/episodes.jsonl')]
+print('MAP-VLA queries on init 30-39 (S = 0, seed 7): d_mem, d_base = each chunk\'s distance to the memory\'s reference actions\n')
+print('| variant | episodes | queries | median abs(d_mem - d_base) / d_base: all, failed, succeeded | median d_base: failed, succeeded | mean alpha (prompted) | alpha > 0.9 | median retrieval distance |')
+print('|---|---|---|---|---|---|---|---|')
+for v in ('mapvla+c2fb05+ns0', 'mapvla+gate+ns0'):
+    r = [x for x in e if x['variant'] == v]
+    cat = lambda k, rr: np.concatenate([x[k] for x in rr if x[k]])
+    gap = lambda rr: np.median(np.abs(cat('d_mem', rr) - cat('d_base', rr)) / np.maximum(cat('d_base', rr), 1e-9))
+    f, s = [x for x in r if not x['success']], [x for x in r if x['success']]
+    al = cat('alphas', r)
+    print(f"| {v} | {len(r)} | {len(al)} | {gap(r):.3f}, {gap(f):.3f}, {gap(s):.3f} | {np.median(cat('d_base', f)):.2f}, "
+          f"{np.median(cat('d_base', s)):.2f} | {al.mean():.2f} | {(al > 0.9).mean():.3f} | {np.median(cat('retrieval_distance', r)):.3f} |")
+PY
