@@ -21,10 +21,12 @@ import json
 import sys
 from pathlib import Path
 
-from mapvla.eval.runner import EPISODES, read_episodes
-from mapvla.eval.stats import compare_variants
+from mapvla.eval.runner import summarize
+from mapvla.eval.stats import compare_variants, pair_key
+from mapvla.experiments.pooling import read_blocks
 from mapvla.experiments.screen import ScreenError, changed_tasks, compose_gated_arm
 from mapvla.offline.library import MANIFEST
+from mapvla.shared.errors import InputError
 from mapvla.shared.io import write_json, write_text
 
 
@@ -51,16 +53,16 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, KeyError, json.JSONDecodeError) as e:
         p.error(f"--gated {a.gated}: not a gated library ({e})")
     ids = {t["key"]: int(t["task_id"]) for t in tasks}
+    try:
+        blocks = read_blocks(a.folders)
+    except InputError as e:
+        p.error(str(e))
     eps, seen = [], {}
-    for folder in a.folders:
-        if not (folder / EPISODES).exists():
-            p.error(f"{folder}: no {EPISODES}")
-        for r in read_episodes(folder / EPISODES):
-            key = (r.get("variant"), r.get("task"), r.get("seed"), r.get("trial"))
+    for folder, records in blocks.items():
+        for r in records:
+            key = (r.get("variant"), *pair_key(r))
             if key in seen:
-                p.error(
-                    f"{folder}: episode {key} (variant, task, seed, trial) is also in {seen[key]}; pool disjoint ones"
-                )
+                p.error(f"{folder}: episode {key} (variant, task, init state, seed) is also in {seen[key]}")
             seen[key] = folder
             eps.append(r)
     if a.init:
@@ -132,19 +134,16 @@ def main(argv: list[str] | None = None) -> int:
             for k, v in checks.items()
         )  # fmt: skip
     )
-    per_task = {}
-    for name in dict.fromkeys([*arms.values(), src["task"]]):
-        counts: dict[int, list[int]] = {}
-        for r in records:
-            if r.get("variant") == name:
-                c = counts.setdefault(int(r["task"]), [0, 0])
-                c[0], c[1] = c[0] + bool(r.get("success")), c[1] + 1
-        per_task[name] = {t: counts[t] for t in sorted(counts)}
+    cells = summarize(records)
+    per_task = {
+        name: {t: [c.successes, c.trials] for t, c in cells.get(name, {}).items()}
+        for name in dict.fromkeys([*arms.values(), src["task"]])
+    }
     lines += ["", "successes per task (successes/episodes):"]
     for name, counts in per_task.items():
         total = [sum(v[0] for v in counts.values()), sum(v[1] for v in counts.values())]
-        cells = " ".join(f"{t}:{s}/{n}" for t, (s, n) in counts.items())
-        lines.append(f"- {name}: {cells} (total {total[0]}/{total[1]})")
+        row = " ".join(f"{t}:{s}/{n}" for t, (s, n) in counts.items())
+        lines.append(f"- {name}: {row} (total {total[0]}/{total[1]})")
     text = "\n".join(lines)
     print(text)
     if a.markdown:

@@ -467,6 +467,9 @@ mapvla evaluate $A --protocol.first_trial 0 --protocol.trials 20 --out runs/l10/
 mapvla evaluate $A --protocol.first_trial 30 --protocol.trials 10 --out runs/l10/eval/gated-30b  # 23:25-23:54
 # (a fresh-clone `bash scripts/test.sh` shared the cores with the 30-39 rollouts); episodes.jsonl and protocol.json
 # copied back to $B/eval-b and $B/gated-30. The init 0-19 ladder (universal-retune/ladder_0-19.md):
+# (the same ladder rows and per-task counts now come from one call, since 2026-12-25: python scripts/gated_ladder.py
+#  $B/eval-b --gated artifacts/memory-libero10x16-c2f-chunk0-gated --source-tag c2f0 --gated-tag gate --suffix +ns0
+#  --init 0 19 --universal universal+ub05+ns0)
 python - <<'PY' > $B/universal-retune/ladder_0-19.md
 import json
 from mapvla.eval.stats import compare_variants as c
