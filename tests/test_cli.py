@@ -306,6 +306,11 @@ def test_background_commands_can_run_without_progress_bars():
     [
         (["--memory.bound_granularities", "universal"], "MemoryConfig.bound_granularities needs a bound"),
         (["--memory.window", "0"], "window must be >= 1, got 0"),
+        (["--start-from", LIBRARY], f"{LIBRARY}: a library to start from needs --memory.prompt_init coarser"),
+        (
+            ["--start-from", LIBRARY, "--memory.prompt_init", "coarser"],
+            f"{LIBRARY} holds prompts ['stage', 'task', 'universal']: none coarser than",
+        ),
     ],
 )
 def test_a_bad_memory_option_is_one_line_before_any_work(extra, message, tmp_path, capsys):

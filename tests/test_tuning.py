@@ -1,6 +1,7 @@
 """Prompt tuning on a real (tiny, trained) policy: only prompts learn, the policy stays bit-identical."""
 
 import copy
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -498,6 +499,46 @@ def test_build_coarse_to_fine_chains_the_granularities(policy, tmp_path):
     assert set(lib.prompts) == {"stage", "task", "universal"}
     with pytest.raises(ValueError, match="MemoryConfig.prompt_init is 'parent'"):
         MemoryConfig(prompt_init="parent")
+
+
+def test_starting_from_a_library_is_the_chain_that_tuned_its_prompts(policy, tmp_path):
+    import json
+
+    from conftest import synthetic_episodes
+    from mapvla.offline.build import MemoryConfig, build_memory
+    from mapvla.offline.library import MemoryLibrary, library_digest
+
+    eps = synthetic_episodes(n_episodes=4)
+    tune = TuneConfig(steps=3, batch_size=8, warmup_steps=1, lr=0.05)
+    chain = MemoryConfig(epsilon=0.05, window=4, tune=tune, prompt_init="coarser")
+    whole = build_memory(policy, eps, tmp_path / "whole", chain, progress=False)
+    uni = build_memory(policy, eps, tmp_path / "uni", replace(chain, granularities=("universal",)), progress=False)
+    fine = replace(chain, granularities=("task", "stage"))
+    lib = build_memory(policy, eps, tmp_path / "fine", fine, progress=False, start=uni, start_path=tmp_path / "uni")
+    # the universal prompt carried over, and the finer ones the same as where the chain tuned all three at once
+    assert set(lib.prompts) == {"universal", "task", "stage"}
+    for g in ("universal", "task", "stage"):
+        assert torch.equal(lib.prompts[g], whole.prompts[g]), g
+    assert not torch.equal(lib.prompts["task"], uni.prompts["universal"].expand_as(lib.prompts["task"]))
+    settings = json.loads((tmp_path / "fine" / "library.json").read_text())["settings"]
+    assert settings["started_from"] == {
+        "library": str(tmp_path / "uni"),
+        "digest": library_digest(tmp_path / "uni"),
+        "granularities": ["universal"],
+    }
+    assert set(json.loads((tmp_path / "fine" / "tuning_log.json").read_text())) == {"task", "stage"}
+    assert set(MemoryLibrary.load(tmp_path / "fine").prompts) == {"universal", "task", "stage"}
+    # what cannot start there is refused before any tuning
+    other = [ep for ep in eps if ep.task_id == 0]  # one of the two tasks
+    cases = [
+        (replace(fine, prompt_init="zero"), uni, eps, "needs --memory.prompt_init coarser"),
+        (replace(chain, granularities=("universal", "task")), uni, eps, "none coarser than"),
+        (replace(chain, granularities=("stage",)), lib, other, "are not this build's tasks"),
+    ]
+    for k, (cfg, start, demos, message) in enumerate(cases):
+        with pytest.raises(ValueError, match=message):
+            build_memory(policy, demos, tmp_path / f"bad{k}", cfg, progress=False, start=start, start_path="S")
+        assert not (tmp_path / f"bad{k}").exists()
 
 
 def test_a_bound_on_some_granularities_leaves_the_others_free(policy, tmp_path):

@@ -82,11 +82,17 @@ def cmd_train(a: argparse.Namespace) -> None:
 
 def cmd_build_memory(a: argparse.Namespace) -> None:
     from mapvla.experiments.pipeline import training_split
-    from mapvla.offline.build import MemoryConfig, build_memory
+    from mapvla.offline.build import MemoryConfig, build_memory, start_granularities
     from mapvla.policies import load_policy, resolve_device
 
     mcfg = dataclass_from_args(MemoryConfig, a, "memory")
     policy = load_policy(a.policy, device=resolve_device(a.device))
+    start = None
+    if a.start_from:
+        from mapvla.offline.library import MemoryLibrary
+
+        start = MemoryLibrary.load(a.start_from, fingerprint=policy.fingerprint())
+        start_granularities(start, mcfg, a.start_from)  # before the dataset's images are read
     ds = _open_dataset(a.data)
     tasks = tuple(a.tasks) if a.tasks else tuple(sorted({m.task_id for m in ds.iter_meta()}))
     split = training_split(ds, tasks, a.demos_per_task, a.holdout_per_task)
@@ -96,7 +102,15 @@ def cmd_build_memory(a: argparse.Namespace) -> None:
     heldout = [ds.episode(i, images=True, resize=fr) for i in split.heldout_ids]
     settings = {"dataset": str(a.data), "command": a.command_line, "split": split.to_dict()}
     lib = build_memory(
-        policy, episodes, a.out, mcfg, extra_settings=settings, heldout=heldout or None, progress=not a.no_progress
+        policy,
+        episodes,
+        a.out,
+        mcfg,
+        extra_settings=settings,
+        heldout=heldout or None,
+        progress=not a.no_progress,
+        start=start,
+        start_path=a.start_from,
     )
     print(
         f"memory library: {a.out} ({len(lib.tasks)} tasks, prompts: "
@@ -565,6 +579,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--device", default="cpu", help="torch device for the policy: cpu (default), cuda[:N], mps, auto")
     s.add_argument("--no-progress", action="store_true", help="no progress bars (logs of background runs)")
+    s.add_argument(
+        "--start-from",
+        default=None,
+        metavar="LIBRARY",
+        help="a library for the same policy: take its prompts coarser than the finest tuned here instead of "
+        "tuning them (needs --memory.prompt_init coarser; e.g. its universal prompt for --memory.granularities "
+        "task stage)",
+    )
     from mapvla.offline.build import MemoryConfig
 
     add_dataclass_args(s, MemoryConfig, "memory")

@@ -28,7 +28,7 @@ import torch
 from mapvla.data.episode import Episode
 from mapvla.data.frames import FrameSet
 from mapvla.offline.alignment import align_labels
-from mapvla.offline.library import MemoryLibrary, TaskMemory
+from mapvla.offline.library import MemoryLibrary, TaskMemory, library_digest
 from mapvla.offline.prompts import GRANULARITIES, PromptLayout
 from mapvla.offline.task_segmentation import segment_task
 from mapvla.offline.tuning import PrefixCache, TuneConfig, tune_prompts
@@ -163,6 +163,47 @@ def coarser_init(granularity: str, tuned: dict, stages_per_task) -> torch.Tensor
     return None
 
 
+def start_granularities(start: MemoryLibrary, config: MemoryConfig, where: str) -> list[str]:
+    """The granularities a build takes from another library ``start`` (``where``: its path, for errors): every
+    one ``start`` holds that this build does not tune and that is coarser than the finest it tunes, so its
+    finer prompts start there and the library it writes holds the whole ladder. Refuses, in one line, a build
+    that does not start coarse to fine or a library that brings nothing to start from."""
+    if config.prompt_init != "coarser":
+        raise InputError(
+            f"{where}: a library to start from needs --memory.prompt_init coarser (finer prompts start at its)"
+        )
+    finest = max(GRANULARITIES.index(g) for g in config.granularities)
+    take = [g for g in GRANULARITIES[:finest] if g in start.prompts and g not in config.granularities]
+    if not take:
+        raise InputError(
+            f"{where} holds prompts {sorted(start.prompts)}: none coarser than {list(config.granularities)} and not "
+            "tuned here, so nothing to start from"
+        )
+    return take
+
+
+def started_prompts(
+    start: MemoryLibrary,
+    config: MemoryConfig,
+    where: str,
+    task_keys: Sequence[str],
+    stages_per_task: Sequence[int] | None = None,
+) -> dict[str, torch.Tensor]:
+    """The prompts of :func:`start_granularities`, once their task table is checked against this build's: task
+    keys in order (for task or stage prompts), stages per task (for stage prompts; checked once
+    ``stages_per_task`` is known, after segmentation)."""
+    take = start_granularities(start, config, where)
+    mine, theirs = list(task_keys), [t.key for t in start.tasks]
+    # a universal prompt serves any task; a task or stage prompt belongs to its row of the task table
+    if set(take) - {"universal"} and mine != theirs:
+        raise InputError(f"{where}: its tasks {theirs} are not this build's tasks {mine} (same keys, same order)")
+    if "stage" in take and stages_per_task is not None:
+        a, b = [int(k) for k in stages_per_task], [t.num_stages for t in start.tasks]
+        if a != b:
+            raise InputError(f"{where}: stages per task {b}, this build's segmentation gives {a}")
+    return {g: start.prompts[g].detach().clone().float() for g in take}
+
+
 def granularity_seed(seed: int, granularity: str) -> int:
     """The tuning seed of one granularity: ``seed + 1000 * position`` in :data:`GRANULARITIES`."""
     return int(seed) + 1000 * GRANULARITIES.index(granularity)
@@ -271,12 +312,16 @@ def build_memory(
     progress: bool = True,
     extra_settings: dict | None = None,
     heldout: Sequence[Episode] | None = None,
+    start: MemoryLibrary | None = None,
+    start_path: str | Path | None = None,
 ) -> MemoryLibrary:
     """Build (or resume building) the memory library for ``policy`` from ``episodes`` (with images).
 
     ``heldout`` episodes (with images; tasks among ``episodes``' tasks) are the evaluation frames of
-    prompt tuning; ``TuneConfig.select="heldout"`` needs them. Writes ``library.*``, ``tuning_log.json``
-    and ``tuning_report.json`` in ``out_dir``.
+    prompt tuning; ``TuneConfig.select="heldout"`` needs them. ``start`` (loaded from ``start_path``): a library
+    for the same policy whose coarser prompts this build starts from instead of tuning them again
+    (:func:`started_prompts`; recorded in the settings with the library's digest). Writes ``library.*``,
+    ``tuning_log.json`` and ``tuning_report.json`` in ``out_dir``.
     """
     out = Path(out_dir)
     heldout = list(heldout or [])
@@ -286,12 +331,18 @@ def build_memory(
     both = sorted(mine & {ep.episode_index for ep in heldout})
     if both:
         raise InputError(f"episodes {both[:10]} are both memory and held-out demonstrations")
+    where = str(start_path) if start_path is not None else "the library to start from"
+    if start is not None:  # every check that needs no segmentation, before any work
+        start.check_policy(policy.fingerprint(), where=where)
+        started_prompts(start, config, where, list(group_by_task(episodes)))
     out.mkdir(parents=True, exist_ok=True)
     ts = prepare_tuning(policy, episodes, config, frames=frames, heldout=heldout)
     tasks, frames, stages_per_task = ts.tasks, ts.frames, ts.stages_per_task
     ho_frames = ts.heldout_frames
 
     prompts, tune_log, report = {}, {}, {}
+    started = {} if start is None else started_prompts(start, config, where, [t.key for t in tasks], stages_per_task)
+    prompts.update(started)
     cache = (
         PrefixCache(policy, frames, dtype=config.tune.cache_dtype, progress=progress)
         if config.tune.cache_prefix
@@ -353,6 +404,12 @@ def build_memory(
         "frames": len(frames),
         "heldout_episodes": [ep.episode_index for ep in heldout],
     }
+    if started:
+        settings["started_from"] = {
+            "library": where,
+            "digest": library_digest(start_path) if start_path is not None else None,
+            "granularities": list(started),
+        }
     settings.update(extra_settings or {})
     lib = MemoryLibrary(fingerprint=policy.fingerprint(), settings=settings, tasks=tasks, prompts=prompts)
     lib.save(out)
