@@ -55,6 +55,23 @@ def test_flags_a_folder_whose_arms_ran_on_two_machines(tmp_path, capsys):
     assert f"WARNING: the arms of a comparison in {a} ran on more than one machine" in capsys.readouterr().out
 
 
+def test_a_kernel_label_alone_does_not_flag_a_folder_but_software_does(tmp_path, capsys):
+    cpu = "AMD EPYC (family 26, model 2, stepping 1, AVX-512), 2 cores, 24 GiB, Linux {}, no GPU"
+    sw = {"torch": "2.13.0+cpu", "mujoco": "3.17.0"}
+    old, new = cpu.format("6.18.44-fc-v5701"), cpu.format("7.3.0-fc-v793")
+    a, b = tmp_path / "a", tmp_path / "b"
+    _write(a, [dict(_rec("base", 0, 0, False, old), software=sw), dict(_rec("stage", 0, 0, True, new), software=sw)])
+    assert pool_blocks.main([str(a), "--pairs", "base:stage"]) == 0
+    text = capsys.readouterr().out
+    assert "WARNING" not in text and f"folder 1, {a}: {old}; {new}" in text  # both labels still named
+    later = dict(sw, torch="2.14.0+cpu")
+    _write(b, [dict(_rec("base", 0, 0, False, old), software=sw), dict(_rec("stage", 0, 0, True, old), software=later)])
+    assert pool_blocks.main([str(b), "--pairs", "base:stage"]) == 0
+    assert f"WARNING: the arms of a comparison in {b} ran on more than one machine (CPU or software)" in (
+        capsys.readouterr().out
+    )
+
+
 def test_bad_input_is_one_line(tmp_path, capsys):
     a, b = tmp_path / "a", tmp_path / "b"
     recs = [_rec("base", 1, 2, True, "m"), _rec("stage", 1, 2, True, "m")]

@@ -7,13 +7,16 @@ episodes ran on one machine. An evaluation that outlives one machine is a set of
 :func:`pool` pools their pairs (paired bootstrap stratified by task, exact McNemar,
 :func:`mapvla.eval.stats.compare_pooled`) without ever pairing an episode of one folder with one of another. A
 (task, init state, seed) paired in two folders is refused (it would count twice); a folder whose two arms of a
-comparison name different machines is flagged. Used by ``mapvla report --ablation-blocks`` and
+comparison ran on different arithmetic (:func:`arithmetic_key`: CPU and software, not the kernel's release label)
+is flagged. Used by ``mapvla report --ablation-blocks`` and
 ``scripts/pool_blocks.py``.
 """
 
 from __future__ import annotations
 
+import json
 import os
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -40,10 +43,33 @@ def episode_machine(episode: Mapping) -> str:
     return str(episode.get("machine") or UNRECORDED)
 
 
+# the kernel's release in a machine description (``..., Linux 7.3.0-fc-v793, no GPU``)
+_KERNEL = re.compile(r", Linux [^,]*")
+
+
+def arithmetic_key(episode: Mapping) -> str:
+    """What decides an episode's floating-point arithmetic: the machine description without the kernel's
+    release label, and the recorded software versions. The kernel does not enter a rollout's arithmetic (the
+    CPU's vector extensions it exposes are in the description): eval-b's 50 base episodes of init 0-4 rerun
+    under another kernel label came out identical to the last chunk sum (results/libero10x16/lr3e-4/kernel-recheck)."""
+    machine = _KERNEL.sub("", episode_machine(episode))
+    software = episode.get("software")
+    return machine if software is None else f"{machine} | {json.dumps(software, sort_keys=True)}"
+
+
+def _paired(eps: Sequence[Mapping], baseline: str, variant: str) -> list[Mapping]:
+    pairs, _ = paired_outcomes(eps, baseline, variant)
+    return [e for e in eps if e.get("variant") in (baseline, variant) and pair_key(e) in pairs]
+
+
 def block_machines(eps: Sequence[Mapping], baseline: str, variant: str) -> list[str]:
     """The machines the paired episodes of one folder ran on (both arms, only the episodes that pair)."""
-    pairs, _ = paired_outcomes(eps, baseline, variant)
-    return sorted({episode_machine(e) for e in eps if e.get("variant") in (baseline, variant) and pair_key(e) in pairs})
+    return sorted({episode_machine(e) for e in _paired(eps, baseline, variant)})
+
+
+def block_arithmetic(eps: Sequence[Mapping], baseline: str, variant: str) -> list[str]:
+    """The :func:`arithmetic_key` values of one folder's paired episodes: more than one, and its pairs are not exact."""
+    return sorted({arithmetic_key(e) for e in _paired(eps, baseline, variant)})
 
 
 def check_folders(folders: Sequence[str | os.PathLike]) -> None:
@@ -63,7 +89,8 @@ def read_blocks(folders: Sequence[str | os.PathLike]) -> dict[str, list[dict]]:
 
 def pool(blocks: Mapping[str, Sequence[Mapping]], pairs: Sequence[tuple[str, str]]) -> list[dict]:
     """One row per comparison (baseline, variant): the pooled figures, the pairs per folder and each folder's
-    machines. Raises ``ValueError`` when a (task, init state, seed) pairs in two folders."""
+    machines; ``mixed_machines`` names a folder whose pairs ran on more than one arithmetic (CPU or software; a
+    kernel label alone does not count). Raises ``ValueError`` when a (task, init state, seed) pairs in two folders."""
     rows = []
     for baseline, variant in pairs:
         c, counts = compare_pooled(blocks, baseline, variant)
@@ -74,7 +101,9 @@ def pool(blocks: Mapping[str, Sequence[Mapping]], pairs: Sequence[tuple[str, str
                 "variant": variant,
                 "pairs_per_folder": counts,
                 "machines": machines,
-                "mixed_machines": [name for name, m in machines.items() if len(m) > 1],
+                "mixed_machines": [
+                    name for name in machines if len(block_arithmetic(blocks[name], baseline, variant)) > 1
+                ],
                 "comparison": None if c is None else c.to_dict(),
             }
         )
@@ -114,7 +143,7 @@ def render(rows: list[dict], folders: Sequence[str], labels: Mapping[str, str] |
     mixed = sorted({name for r in rows for name in r["mixed_machines"]})
     if mixed:
         out.append(
-            f"\nWARNING: the arms of a comparison in {', '.join(mixed)} ran on more than one machine: "
-            "those pairs are not exact (split the folder by machine)"
+            f"\nWARNING: the arms of a comparison in {', '.join(mixed)} ran on more than one machine (CPU or "
+            "software): those pairs are not exact (split the folder by machine)"
         )
     return "\n".join(out)
