@@ -579,3 +579,103 @@ for v in ('mapvla+c2fb05+ns0', 'mapvla+gate+ns0'):
     print(f"| {v} | {len(r)} | {len(al)} | {gap(r):.3f}, {gap(f):.3f}, {gap(s):.3f} | {np.median(cat('d_base', f)):.2f}, "
           f"{np.median(cat('d_base', s)):.2f} | {al.mean():.2f} | {(al > 0.9).mean():.3f} | {np.median(cat('retrieval_distance', r)):.3f} |")
 PY
+
+# 2026-12-25, 03:21-05:42 UTC (the same family-26 EPYC; runs/s32_*.sh; times in runs/s32.times): the one chain again with
+# only its universal prompt bounded, and u-task's (unbounded) universal prompt rolled out.
+# The rule (written 03:21, before this library was built): $B/one-chain-ub/rule.txt.
+# The chain: the 00:09 block's build line plus --memory.bound_granularities universal (1 thread, 03:21-04:04; its
+# universal prompt is bit-identical to u-task-b05's and c2f-b05's); copied to artifacts/memory-libero10x16-c2f-ub05
+mapvla build-memory --policy artifacts/pi0tiny-libero10x16/checkpoint --data runs/data/libero10 --holdout-per-task 2 \
+  --memory.granularities universal task stage --memory.prompt_init coarser --memory.tune.steps 500 \
+  --memory.tune.select heldout --memory.tune.lr 3e-4 --memory.tune.eval_every 50 --memory.tune.eval_frames 1024 \
+  --memory.tune.num_threads 1 --memory.tune.noise_scale 0 --memory.tune.objective chunk --memory.tune.flow_samples 1 \
+  --memory.tune.eval_flow_samples 1 --memory.tune.balance task --memory.tune.prompt_bound 0.05 \
+  --memory.bound_granularities universal --out runs/l10/memory-c2f-ub05
+# (the same library, without tuning the universal prompt again, since 7b2d4d7:
+#  mapvla build-memory ... --memory.granularities task stage --start-from artifacts/memory-libero10x16-u-task-b05 ...)
+# beside it (1 worker, 03:21-04:02): u-task's universal prompt on init 30-39 into a copy of gated-30 (runs/l10/eval/gated-30c)
+mapvla evaluate --policy artifacts/pi0tiny-libero10x16/checkpoint --library artifacts/memory-libero10x16-u-task --tag utask \
+  --modes universal --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.first_trial 30 --protocol.trials 10 --protocol.seeds 7 \
+  --workers 1 --noise-scale 0 --out runs/l10/eval/gated-30c --no-progress
+# open loop (1 thread, 04:04-04:09, beside the rollouts); table: runs/s32_openloop.py > $B/one-chain-ub/open_loop.md
+mapvla diagnose --library runs/l10/memory-c2f-ub05 --policy artifacts/pi0tiny-libero10x16/checkpoint --data runs/data/libero10 \
+  --episodes $H --noise-scale 0 --out $B/one-chain-ub/c2f-ub05_heldout.json
+# the rule's rollouts (2 workers, nice 5), one arm at a time, mapvla first: init 30-39 into gated-30c, then 45-49 into
+# a copy of gated-45 (runs/l10/eval/gated-45c) until a stop file; a fresh-clone test run beside them 04:04-04:20
+L="--policy artifacts/pi0tiny-libero10x16/checkpoint --library runs/l10/memory-c2f-ub05 --tag c2fub05
+  --protocol.tasks 0 1 2 3 4 5 6 7 8 9 --protocol.seeds 7 --workers 2 --noise-scale 0 --no-progress"
+for m in mapvla stage task; do
+  mapvla evaluate $L --modes $m --protocol.first_trial 30 --protocol.trials 10 --out runs/l10/eval/gated-30c
+done
+for m in mapvla stage task; do
+  mapvla evaluate $L --modes $m --protocol.first_trial 45 --protocol.trials 5 --out runs/l10/eval/gated-45c
+done
+# tables (episodes.jsonl and protocol.json of gated-30c and gated-45c copied back to $B/gated-30 and $B/gated-45 first)
+python - <<'PY' > $B/one-chain-ub/open_loop.md
+import json
+B = 'results/libero10x16/lr3e-4'
+rows = [('c2f0', f'{B}/universal-retune/c2f0_heldout.json', f'{B}/one-chain/c2f0_heldout_task_stage.json'),
+        ('c2f-b05', f'{B}/one-chain/c2f-b05_heldout.json', None), ('c2f-ub05', f'{B}/one-chain-ub/c2f-ub05_heldout.json', None)]
+print('Held-out chunk error at S = 0 (`mapvla diagnose --noise-scale 0`, the 20 held-out demos, 2 per task; change\n'
+      'against the base on the same frames, 95% bootstrap over demos). c2f0: `artifacts/memory-libero10x16-c2f-chunk0`;\n'
+      'c2f-b05: `artifacts/memory-libero10x16-c2f-b05` (every granularity bounded); c2f-ub05: this folder\'s chain\n'
+      '(`rule.txt`; `artifacts/memory-libero10x16-c2f-ub05`, the universal prompt bounded, task and stage free).\n')
+print('| library | prompt | change [95% CI] | prompts below the base | tasks made worse | largest per-task change |')
+print('|---|---|---|---|---|---|')
+for name, f, f2 in rows:
+    d = json.load(open(f))['prompt_losses']
+    if f2:
+        d.update({k: v for k, v in json.load(open(f2))['prompt_losses'].items() if k in ('task', 'stage')})
+    for g in ('universal', 'task', 'stage'):
+        x = d[g]; pt = x['per_task']
+        big = max(pt, key=pt.get)
+        print(f"| {name} | {g} | {100*x['rel_change']:+.1f}% [{100*x['ci95'][0]:+.1f}, {100*x['ci95'][1]:+.1f}] | "
+              f"{x['prompts_below_base']} / {x['prompts_evaluated']} | {sum(v > 0 for v in pt.values())} of 10 | "
+              f"{100*pt[big]:+.1f}% ({big}) |")
+PY
+O=$B/one-chain-ub
+R="base+ns0:universal+ub05+ns0 universal+ub05+ns0:task+c2fub05+ns0 task+c2fub05+ns0:stage+c2fub05+ns0
+  stage+c2fub05+ns0:mapvla+c2fub05+ns0 base+ns0:task+c2fub05+ns0 base+ns0:stage+c2fub05+ns0 base+ns0:mapvla+c2fub05+ns0
+  mapvla+gate+ns0:mapvla+c2fub05+ns0 mapvla+c2fb05+ns0:mapvla+c2fub05+ns0"
+X="task+gate+ns0:task+c2fub05+ns0 stage+gate+ns0:stage+c2fub05+ns0 task+c2fb05+ns0:task+c2fub05+ns0
+  stage+c2fb05+ns0:stage+c2fub05+ns0"
+python scripts/pool_blocks.py $B/gated-30 --pairs $R $X --markdown $O/ladder_30-39.md --json $O/ladder_30-39.json
+if grep -q '"mapvla+c2fub05+ns0"' $B/gated-45/episodes.jsonl; then
+  python scripts/pool_blocks.py $B/gated-45 --pairs $R --markdown $O/ladder_45-49.md --json $O/ladder_45-49.json
+  python scripts/pool_blocks.py $B/gated-30 $B/gated-45 --pairs $R --markdown $O/ladder_pooled.md --json $O/ladder_pooled.json
+fi
+python scripts/pool_blocks.py $B/gated-30 --pairs base+ns0:universal+utask+ns0 universal+ub05+ns0:universal+utask+ns0 \
+  universal+gate+ns0:universal+utask+ns0 --markdown $O/universal_utask_30-39.md --json $O/universal_utask_30-39.json
+python - <<'PY' > $O/blend_30-39.md
+import json, numpy as np, collections
+e = [json.loads(l) for l in open('results/libero10x16/lr3e-4/gated-30/episodes.jsonl')]
+print('MAP-VLA queries on init 30-39 (S = 0, seed 7): d_mem, d_base = each chunk\'s distance to the memory\'s reference actions\n')
+print('| variant | episodes | queries | median abs(d_mem - d_base) / d_base: all, failed, succeeded | median d_base: failed, succeeded | mean alpha (prompted) | alpha > 0.9 | median retrieval distance |')
+print('|---|---|---|---|---|---|---|---|')
+for v in ('mapvla+c2fub05+ns0', 'mapvla+c2fb05+ns0', 'mapvla+gate+ns0'):
+    r = [x for x in e if x['variant'] == v]
+    cat = lambda k, rr: np.concatenate([x[k] for x in rr if x[k]])
+    gap = lambda rr: np.median(np.abs(cat('d_mem', rr) - cat('d_base', rr)) / np.maximum(cat('d_base', rr), 1e-9))
+    f, s = [x for x in r if not x['success']], [x for x in r if x['success']]
+    al = cat('alphas', r)
+    print(f"| {v} | {len(r)} | {len(al)} | {gap(r):.3f}, {gap(f):.3f}, {gap(s):.3f} | {np.median(cat('d_base', f)):.2f}, "
+          f"{np.median(cat('d_base', s)):.2f} | {al.mean():.2f} | {(al > 0.9).mean():.3f} | {np.median(cat('retrieval_distance', r)):.3f} |")
+print('\nsuccesses per task (tasks 0-9) and in all, init 30-39\n')
+pt = collections.defaultdict(collections.Counter); n = collections.Counter()
+for x in e:
+    pt[x['variant']][x['task']] += bool(x['success']); n[x['variant']] += 1
+for v in ('base+ns0', 'universal+ub05+ns0', 'universal+utask+ns0', 'task+c2fub05+ns0', 'stage+c2fub05+ns0', 'mapvla+c2fub05+ns0',
+          'task+c2fb05+ns0', 'stage+c2fb05+ns0', 'mapvla+c2fb05+ns0', 'task+gate+ns0', 'stage+gate+ns0', 'mapvla+gate+ns0'):
+    print(f'- {v}: ' + ' '.join(str(pt[v][t]) for t in range(10)) + f' ({sum(pt[v].values())} of {n[v]})')
+PY
+python - <<'PY' > $O/per_task_45-49.md
+import json, collections
+e = [json.loads(l) for l in open('results/libero10x16/lr3e-4/gated-45/episodes.jsonl')]
+pt = collections.defaultdict(collections.Counter); n = collections.Counter()
+for x in e:
+    pt[x['variant']][x['task']] += bool(x['success']); n[x['variant']] += 1
+print('successes per task (tasks 0-9) and in all, init 45-49, S = 0, seed 7\n')
+for v in ('base+ns0', 'universal+ub05+ns0', 'task+c2fub05+ns0', 'stage+c2fub05+ns0', 'mapvla+c2fub05+ns0',
+          'task+c2fb05+ns0', 'stage+c2fb05+ns0', 'mapvla+c2fb05+ns0', 'mapvla+gate+ns0'):
+    print(f'- {v}: ' + ' '.join(str(pt[v][t]) for t in range(10)) + f' ({sum(pt[v].values())} of {n[v]})')
+PY
