@@ -67,11 +67,6 @@ def block_machines(eps: Sequence[Mapping], baseline: str, variant: str) -> list[
     return sorted({episode_machine(e) for e in _paired(eps, baseline, variant)})
 
 
-def block_arithmetic(eps: Sequence[Mapping], baseline: str, variant: str) -> list[str]:
-    """The :func:`arithmetic_key` values of one folder's paired episodes: more than one, and its pairs are not exact."""
-    return sorted({arithmetic_key(e) for e in _paired(eps, baseline, variant)})
-
-
 def check_folders(folders: Sequence[str | os.PathLike]) -> None:
     """Refuse a folder without episode records, or one given twice (its pairs would count twice)."""
     for f in folders:
@@ -94,16 +89,16 @@ def pool(blocks: Mapping[str, Sequence[Mapping]], pairs: Sequence[tuple[str, str
     rows = []
     for baseline, variant in pairs:
         c, counts = compare_pooled(blocks, baseline, variant)
-        machines = {name: block_machines(eps, baseline, variant) for name, eps in blocks.items() if counts[name]}
+        # each folder's paired episodes, found once for both the machines named and the exactness check
+        paired = {name: _paired(eps, baseline, variant) for name, eps in blocks.items() if counts[name]}
+        machines = {name: sorted({episode_machine(e) for e in p}) for name, p in paired.items()}
         rows.append(
             {
                 "baseline": baseline,
                 "variant": variant,
                 "pairs_per_folder": counts,
                 "machines": machines,
-                "mixed_machines": [
-                    name for name in machines if len(block_arithmetic(blocks[name], baseline, variant)) > 1
-                ],
+                "mixed_machines": [name for name, p in paired.items() if len({arithmetic_key(e) for e in p}) > 1],
                 "comparison": None if c is None else c.to_dict(),
             }
         )

@@ -170,7 +170,7 @@ def start_granularities(start: MemoryLibrary, config: MemoryConfig, where: str) 
     that does not start coarse to fine or a library that brings nothing to start from."""
     if config.prompt_init != "coarser":
         raise InputError(
-            f"{where}: a library to start from needs --memory.prompt_init coarser (finer prompts start at its)"
+            f"{where}: a library to start from needs --memory.prompt_init coarser (finer prompts start at its prompts)"
         )
     finest = max(GRANULARITIES.index(g) for g in config.granularities)
     take = [g for g in GRANULARITIES[:finest] if g in start.prompts and g not in config.granularities]
