@@ -564,21 +564,8 @@ for f, lo, hi in (('results/libero10x16/lr3e-4/gated-30', 30, 39), ('results/lib
             print(f'- {v}: ' + ' '.join(str(pt[v][t]) for t in range(10)) + f' ({sum(pt[v].values())} of {n[v]})')
     print()
 PY
-python - <<'PY' > $B/one-chain/blend.md
-import json, numpy as np
-e = [json.loads(l) for l in open('results/libero10x16/lr3e-4/gated-30/episodes.jsonl')]
-print('MAP-VLA queries on init 30-39 (S = 0, seed 7): d_mem, d_base = each chunk\'s distance to the memory\'s reference actions\n')
-print('| variant | episodes | queries | median abs(d_mem - d_base) / d_base: all, failed, succeeded | median d_base: failed, succeeded | mean alpha (prompted) | alpha > 0.9 | median retrieval distance |')
-print('|---|---|---|---|---|---|---|---|')
-for v in ('mapvla+c2fb05+ns0', 'mapvla+gate+ns0'):
-    r = [x for x in e if x['variant'] == v]
-    cat = lambda k, rr: np.concatenate([x[k] for x in rr if x[k]])
-    gap = lambda rr: np.median(np.abs(cat('d_mem', rr) - cat('d_base', rr)) / np.maximum(cat('d_base', rr), 1e-9))
-    f, s = [x for x in r if not x['success']], [x for x in r if x['success']]
-    al = cat('alphas', r)
-    print(f"| {v} | {len(r)} | {len(al)} | {gap(r):.3f}, {gap(f):.3f}, {gap(s):.3f} | {np.median(cat('d_base', f)):.2f}, "
-          f"{np.median(cat('d_base', s)):.2f} | {al.mean():.2f} | {(al > 0.9).mean():.3f} | {np.median(cat('retrieval_distance', r)):.3f} |")
-PY
+# (the table from a script since 2026-12-25 06:50, the same rows as the heredoc that first made it)
+python scripts/blend_gap.py $B/gated-30 --variants mapvla+c2fb05+ns0 mapvla+gate+ns0 --markdown $B/one-chain/blend.md
 
 # 2026-12-25, 03:21-05:42 UTC (the same family-26 EPYC; runs/s32_*.sh; times in runs/s32.times): the one chain again with
 # only its universal prompt bounded, and u-task's (unbounded) universal prompt rolled out.
@@ -646,28 +633,10 @@ if grep -q '"mapvla+c2fub05+ns0"' $B/gated-45/episodes.jsonl; then
 fi
 python scripts/pool_blocks.py $B/gated-30 --pairs base+ns0:universal+utask+ns0 universal+ub05+ns0:universal+utask+ns0 \
   universal+gate+ns0:universal+utask+ns0 --markdown $O/universal_utask_30-39.md --json $O/universal_utask_30-39.json
-python - <<'PY' > $O/blend_30-39.md
-import json, numpy as np, collections
-e = [json.loads(l) for l in open('results/libero10x16/lr3e-4/gated-30/episodes.jsonl')]
-print('MAP-VLA queries on init 30-39 (S = 0, seed 7): d_mem, d_base = each chunk\'s distance to the memory\'s reference actions\n')
-print('| variant | episodes | queries | median abs(d_mem - d_base) / d_base: all, failed, succeeded | median d_base: failed, succeeded | mean alpha (prompted) | alpha > 0.9 | median retrieval distance |')
-print('|---|---|---|---|---|---|---|---|')
-for v in ('mapvla+c2fub05+ns0', 'mapvla+c2fb05+ns0', 'mapvla+gate+ns0'):
-    r = [x for x in e if x['variant'] == v]
-    cat = lambda k, rr: np.concatenate([x[k] for x in rr if x[k]])
-    gap = lambda rr: np.median(np.abs(cat('d_mem', rr) - cat('d_base', rr)) / np.maximum(cat('d_base', rr), 1e-9))
-    f, s = [x for x in r if not x['success']], [x for x in r if x['success']]
-    al = cat('alphas', r)
-    print(f"| {v} | {len(r)} | {len(al)} | {gap(r):.3f}, {gap(f):.3f}, {gap(s):.3f} | {np.median(cat('d_base', f)):.2f}, "
-          f"{np.median(cat('d_base', s)):.2f} | {al.mean():.2f} | {(al > 0.9).mean():.3f} | {np.median(cat('retrieval_distance', r)):.3f} |")
-print('\nsuccesses per task (tasks 0-9) and in all, init 30-39\n')
-pt = collections.defaultdict(collections.Counter); n = collections.Counter()
-for x in e:
-    pt[x['variant']][x['task']] += bool(x['success']); n[x['variant']] += 1
-for v in ('base+ns0', 'universal+ub05+ns0', 'universal+utask+ns0', 'task+c2fub05+ns0', 'stage+c2fub05+ns0', 'mapvla+c2fub05+ns0',
-          'task+c2fb05+ns0', 'stage+c2fb05+ns0', 'mapvla+c2fb05+ns0', 'task+gate+ns0', 'stage+gate+ns0', 'mapvla+gate+ns0'):
-    print(f'- {v}: ' + ' '.join(str(pt[v][t]) for t in range(10)) + f' ({sum(pt[v].values())} of {n[v]})')
-PY
+# (the table from a script since 2026-12-25 06:50, the same rows as the heredoc that first made it)
+python scripts/blend_gap.py $B/gated-30 --variants mapvla+c2fub05+ns0 mapvla+c2fb05+ns0 mapvla+gate+ns0 \
+  --per-task base+ns0 universal+ub05+ns0 universal+utask+ns0 task+c2fub05+ns0 stage+c2fub05+ns0 mapvla+c2fub05+ns0 \
+  task+c2fb05+ns0 stage+c2fb05+ns0 mapvla+c2fb05+ns0 task+gate+ns0 stage+gate+ns0 mapvla+gate+ns0 --markdown $O/blend_30-39.md
 python - <<'PY' > $O/per_task_45-49.md
 import json, collections
 e = [json.loads(l) for l in open('results/libero10x16/lr3e-4/gated-45/episodes.jsonl')]

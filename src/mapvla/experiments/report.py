@@ -10,7 +10,7 @@ import datetime as _dt
 import json
 import os
 import re
-from collections.abc import Collection
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -493,6 +493,70 @@ def ensemble_stats(episodes: list[dict], variant: str = "mapvla") -> dict:
         "decisive_queries": int(decisive.sum()),
         "decisive_gripper_share_median": float(np.median(share[decisive])) if decisive.any() else None,
     }
+
+
+def blend_gap_stats(episodes: list[dict], variant: str) -> dict:
+    """How far apart the blend's two chunks were, per MAP-VLA query of ``variant``, split by episode outcome.
+
+    ``gap`` is the median of ``|d_mem - d_base| / d_base`` (the prompted chunk's distance to the reference
+    actions against the base chunk's, relative to the base's): near 0, alpha sits at 0.5 and the blend
+    executes the base chunk whatever the prompt did. Each split (all, failed, succeeded) pools the queries of
+    its episodes; a split without queries is None. Episodes of other variants, or without queries, are ignored.
+    """
+    eps = [e for e in episodes if e.get("variant") == variant]
+
+    def cat(key: str, rows: list[dict]) -> np.ndarray:
+        parts = [np.asarray(e.get(key, []), dtype=np.float64) for e in rows]
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    def gap(rows: list[dict]) -> float | None:
+        dm, db = cat("d_mem", rows), cat("d_base", rows)
+        return float(np.median(np.abs(dm - db) / np.maximum(db, 1e-9))) if len(db) else None
+
+    def med(key: str, rows: list[dict]) -> float | None:
+        x = cat(key, rows)
+        return float(np.median(x)) if len(x) else None
+
+    failed = [e for e in eps if not e.get("success")]
+    succeeded = [e for e in eps if e.get("success")]
+    alphas = cat("alphas", eps)
+    return {
+        "episodes": len(eps),
+        "queries": int(len(alphas)),
+        "gap": {"all": gap(eps), "failed": gap(failed), "succeeded": gap(succeeded)},
+        "d_base_median": {"failed": med("d_base", failed), "succeeded": med("d_base", succeeded)},
+        "alpha_mean": float(alphas.mean()) if len(alphas) else None,
+        "alpha_above_0.9": float(np.mean(alphas > 0.9)) if len(alphas) else None,
+        "retrieval_distance_median": med("retrieval_distance", eps),
+    }
+
+
+def blend_gap_markdown(rows: dict[str, dict]) -> str:
+    """A table of :func:`blend_gap_stats` per variant (``{variant: stats}``)."""
+
+    def f(x: float | None, digits: int) -> str:
+        return "-" if x is None else f"{x:.{digits}f}"
+
+    lines = [
+        "| variant | episodes | queries | median abs(d_mem - d_base) / d_base: all, failed, succeeded | "
+        "median d_base: failed, succeeded | mean alpha (prompted) | alpha > 0.9 | median retrieval distance |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for v, s in rows.items():
+        g, d = s["gap"], s["d_base_median"]
+        lines.append(
+            f"| {v} | {s['episodes']} | {s['queries']} | {f(g['all'], 3)}, {f(g['failed'], 3)}, "
+            f"{f(g['succeeded'], 3)} | {f(d['failed'], 2)}, {f(d['succeeded'], 2)} | {f(s['alpha_mean'], 2)} | "
+            f"{f(s['alpha_above_0.9'], 3)} | {f(s['retrieval_distance_median'], 3)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def per_task_successes(episodes: list[dict], variant: str, tasks: Sequence[int]) -> tuple[list[int], int, int]:
+    """``(successes per task in ``tasks`` order, successes, episodes)`` of ``variant``."""
+    eps = [e for e in episodes if e.get("variant") == variant]
+    per = [sum(bool(e.get("success")) for e in eps if e.get("task") == t) for t in tasks]
+    return per, sum(bool(e.get("success")) for e in eps), len(eps)
 
 
 # The ensemble options recomputed on the logged queries: (label, temperature, per-dimension weighting)
