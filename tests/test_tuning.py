@@ -214,6 +214,59 @@ def test_heldout_selection_never_ends_above_base(policy, tiny_frames, tmp_path):
         tune_prompts(policy, frames, lay.index(frames.task, frames.stages), lay.num_prompts, cfg, progress=False)
 
 
+def test_shared_selection_keeps_every_prompt_at_one_step(policy, tiny_frames, tmp_path):
+    """select='heldout_shared': every prompt at the evaluated step whose loss over all held-out frames is
+    lowest; the prompts are those of that step (measured again on the same draws); a resumed run agrees."""
+    from conftest import synthetic_episodes
+    from mapvla.offline import tuning
+
+    lay = PromptLayout("stage", (2, 2))
+    frames = shifted_frames(tiny_frames, stage=1, shift=0.8)
+    held = shifted_frames(
+        FrameSet.from_episodes(synthetic_episodes(4, seed=9), policy.config.cameras, resize=policy.frame_transform()),
+        stage=1,
+        shift=0.8,
+    )
+    cfg = TuneConfig(steps=40, batch_size=8, lr=3e-2, warmup_steps=2, eval_every=10, select="heldout_shared")
+    args = (policy, frames, lay.index(frames.task, frames.stages), lay.num_prompts, cfg)
+    kw = dict(progress=False, heldout=held, heldout_index=lay.index(held.task, held.stages))
+    res = tune_prompts(*args, **kw)
+    overall = [e["loss"] for e in res.eval_log]
+    want = [0, 10, 20, 30, 40][int(np.argmin(overall))]
+    assert {r["step"] for r in res.report} == {want}
+    for p, r in enumerate(res.report):
+        if r["eval_frames"]:
+            at = res.eval_log[int(np.argmin(overall))]["per_prompt"][p]
+            assert r["prompted_loss"] == pytest.approx(at, rel=1e-5)
+    # the shifted stage is learnt, so the shared step is not the base's; and the prompts' own best steps differ,
+    # so a per-prompt choice would not have given this one step
+    assert want > 0 and min(overall) < overall[0]
+    own = {
+        int(np.argmin([e["per_prompt"][p] for e in res.eval_log])) for p, r in enumerate(res.report) if r["eval_frames"]
+    }
+    assert len(own) > 1, own
+    # the cross-fitted estimate is there, one step per fold for all prompts
+    assert any(r.get("crossfit_frames") for r in res.report)
+    # the same run interrupted at its first checkpoint and resumed: the same prompts and steps
+    real = tuning._save
+
+    def boom(*a, **k):
+        real(*a, **k)
+        raise KeyboardInterrupt
+
+    ck = TuneConfig(**{**cfg.__dict__, "checkpoint_every": 20})
+    straight = tune_prompts(*args[:4], ck, **kw)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(tuning, "_save", boom)
+        with pytest.raises(KeyboardInterrupt):
+            tune_prompts(*args[:4], ck, **kw, out_dir=tmp_path)
+    resumed = tune_prompts(*args[:4], ck, **kw, out_dir=tmp_path)
+    assert torch.equal(resumed.prompts, straight.prompts)
+    assert [r["step"] for r in resumed.report] == [r["step"] for r in straight.report]
+    with pytest.raises(ValueError, match="select='heldout_shared' needs held-out frames"):
+        tune_prompts(*args, progress=False)
+
+
 def test_prompt_bound_holds_per_token(policy, tiny_frames):
     from mapvla.offline.tuning import token_norms
 

@@ -832,10 +832,15 @@ def tuning_report_markdown(rep: dict) -> str:
             + f"{below}/{len(rows)} | {cf_cell}{ratio} |"
         )
     sel = (rep.get("tune") or {}).get("select")
-    if sel == "heldout":
+    if sel in ("heldout", "heldout_shared"):
+        chosen = (
+            "Each prompt's step is chosen by its lowest loss on these frames"
+            if sel == "heldout"
+            else "One step per granularity is chosen by the lowest loss over all these frames"
+        )
         lines += [
             "",
-            "*Each prompt's step is chosen by its lowest loss on these frames (step 0 is the base), so "
+            f"*{chosen} (step 0 is the base or the coarser start), so "
             '"change" is measured where it was chosen and leans optimistic. '
             + (
                 '"Step chosen on the other fold": the step chosen on one held-out demonstration per task and '

@@ -318,15 +318,17 @@ def build_memory(
     """Build (or resume building) the memory library for ``policy`` from ``episodes`` (with images).
 
     ``heldout`` episodes (with images; tasks among ``episodes``' tasks) are the evaluation frames of
-    prompt tuning; ``TuneConfig.select="heldout"`` needs them. ``start`` (loaded from ``start_path``): a library
-    for the same policy whose coarser prompts this build starts from instead of tuning them again
-    (:func:`started_prompts`; recorded in the settings with the library's digest). Writes ``library.*``,
-    ``tuning_log.json`` and ``tuning_report.json`` in ``out_dir``.
+    prompt tuning; ``TuneConfig.select="heldout"`` or ``"heldout_shared"`` needs them. ``start`` (loaded
+    from ``start_path``): a library for the same policy whose coarser prompts this build starts from
+    instead of tuning them again (:func:`started_prompts`; recorded in the settings with the library's
+    digest). Writes ``library.*``, ``tuning_log.json`` and ``tuning_report.json`` in ``out_dir``.
     """
     out = Path(out_dir)
     heldout = list(heldout or [])
-    if config.tune.select == "heldout" and not heldout:
-        raise InputError("TuneConfig.select='heldout' needs held-out demonstrations (build_memory(..., heldout=...))")
+    if config.tune.select in ("heldout", "heldout_shared") and not heldout:
+        raise InputError(
+            f"TuneConfig.select={config.tune.select!r} needs held-out demonstrations (build_memory(..., heldout=...))"
+        )
     mine = {ep.episode_index for ep in episodes}
     both = sorted(mine & {ep.episode_index for ep in heldout})
     if both:

@@ -24,7 +24,10 @@ What makes the signal measurable and strong enough:
   ``select="heldout"`` keeps each prompt at the step of its lowest held-out loss (step 0 is the zero
   prompt, i.e. the base policy, so a prompt that never helps stays at zero). Prompts are separate
   parameters with separate gradients, so selecting each at its own step is the same as stopping each
-  at its own step.
+  at its own step. A stage prompt's held-out frames are few (a few dozen), so its own minimum partly fits
+  their noise; ``select="heldout_shared"`` keeps every prompt of the call (one granularity) at the one
+  step whose loss over all held-out frames together is lowest: one choice on thousands of frames instead
+  of one per prompt on dozens.
 - **A norm bound, as an option** (``prompt_bound``): the language tokens of the built-in policy are
   about an order of magnitude smaller than its image tokens, so an unconstrained prompt can swamp the
   instruction at no cost in image tokens. With ``prompt_bound > 0`` every token of every prompt is
@@ -62,7 +65,7 @@ BALANCE = ("stage", "task", "none")
 # ``sampled_chunk_loss_multi``). At noise scale 0 the flow loss is degenerate for tau > 0 (x_tau = tau * A
 # reveals the target), so only "chunk" measures what the deterministic sampler does.
 OBJECTIVES = ("flow", "chunk")
-SELECT = ("last", "heldout")
+SELECT = ("last", "heldout", "heldout_shared")
 STATE_NAME = "tune_state"
 
 
@@ -94,7 +97,9 @@ class TuneConfig:
     eval_frames: int = 256  # evaluation frames per prompt, at most (evenly spaced)
     eval_flow_samples: int = 4
     eval_seed: int = 0
-    select: str = "last"  # "heldout": each prompt kept at its lowest held-out loss
+    # "heldout": each prompt kept at its lowest held-out loss; "heldout_shared": every prompt at the one step
+    # of the lowest loss over all held-out frames
+    select: str = "last"
     prompt_bound: float = 0.0  # > 0: ||V_j|| <= prompt_bound * mean ||P_base_j|| per token j (0: unbounded)
     cache_prefix: bool = True
     cache_dtype: str = "float32"  # "float16" halves the cache for large prefixes
@@ -450,8 +455,8 @@ def tune_prompts(
             raise InputError(f"heldout frames need heldout_index of shape ({len(heldout)},)")
         if len(heldout_index) and (heldout_index.min() < 0 or heldout_index.max() >= num_prompts):
             raise InputError(f"heldout_index values must lie in 0..{num_prompts - 1}")
-    elif cfg.select == "heldout":
-        raise InputError("TuneConfig.select='heldout' needs held-out frames (tune_prompts(..., heldout=...))")
+    elif cfg.select in ("heldout", "heldout_shared"):
+        raise InputError(f"TuneConfig.select={cfg.select!r} needs held-out frames (tune_prompts(..., heldout=...))")
     if cfg.objective == "chunk" and not callable(getattr(policy, "sampled_chunk_loss_multi", None)):
         raise InputError(
             f"TuneConfig.objective='chunk' needs a policy with sampled_chunk_loss_multi; {type(policy).__name__} "
@@ -526,10 +531,15 @@ def tune_prompts(
         history.append(start_frames.astype(np.float32))
     best_loss, best_step = start_pp.copy(), np.zeros(num_prompts, dtype=np.int64)
     state = Path(out_dir) if out_dir is not None else None
+    # heldout_shared: the prompts at the step whose loss over all evaluation frames is lowest so far
+    shared: torch.Tensor | None = None
     if state is not None and resume and has_run_state(state, STATE_NAME):
-        step, log, eval_log, best, best_loss, best_step, history = _load(state, bank, opt, gen, meta)
+        step, log, eval_log, best, best_loss, best_step, history, shared = _load(state, bank, opt, gen, meta)
     else:
         eval_log.append(_eval_record(0, start_pp, base_pp, ev))
+    # (a state without them was written by another select, whose config hash differs: never resumed here)
+    shared = best.clone() if shared is None else shared
+    shared_step = _shared_step(eval_log)
 
     sampler = _Sampler(
         len(frames),
@@ -581,8 +591,10 @@ def tune_prompts(
                     sel = torch.from_numpy(np.flatnonzero(better))
                     best[sel] = bank.prompts.detach()[sel].clone()
                     best_loss[better], best_step[better] = now[better], step
+                if _shared_step(eval_log) == step:
+                    shared, shared_step = bank.prompts.detach().clone(), step
             if state is not None and ((cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or step == cfg.steps):
-                _save(state, step, bank, opt, gen, meta, log, eval_log, best, best_loss, best_step, history)
+                _save(state, step, bank, opt, gen, meta, log, eval_log, best, best_loss, best_step, history, shared)
     finally:
         bar.close()
     last = bank.prompts.detach().cpu().clone()
@@ -594,14 +606,18 @@ def tune_prompts(
         unseen = torch.from_numpy(counts == 0)
         chosen = torch.where(unseen[:, None, None], last, best.cpu())
         steps_of = np.where(counts == 0, step, best_step)
+    elif cfg.select == "heldout_shared":
+        chosen, steps_of = shared.cpu(), np.full(num_prompts, shared_step)
     if cfg.select == "last" and eval_log and eval_log[-1]["step"] == step:
         final = np.array([np.nan if x is None else x for x in eval_log[-1]["per_prompt"]], dtype=np.float64)
     else:
         final = ev.per_prompt(ev.frame_losses(chosen))
     frames_pp = np.bincount(prompt_index, minlength=num_prompts)
     cf = None
-    if cfg.select == "heldout" and history is not None and len(history) > 1:
-        cf = crossfit_selection(np.stack(history), ev.rows, ev.folds, num_prompts)
+    if cfg.select in ("heldout", "heldout_shared") and history is not None and len(history) > 1:
+        cf = crossfit_selection(
+            np.stack(history), ev.rows, ev.folds, num_prompts, shared=cfg.select == "heldout_shared"
+        )
     report = []
     for p in range(num_prompts):
         b0, b1 = float(base_pp[p]), float(final[p])
@@ -638,7 +654,7 @@ def tune_prompts(
 
 
 def crossfit_selection(
-    history: np.ndarray, rows: np.ndarray, folds: np.ndarray, num_prompts: int
+    history: np.ndarray, rows: np.ndarray, folds: np.ndarray, num_prompts: int, shared: bool = False
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """An honest estimate of choosing each prompt's step on the evaluation frames.
 
@@ -646,8 +662,10 @@ def crossfit_selection(
     prompt); ``rows`` (N,) the frames' prompts; ``folds`` (N,) 0 / 1 (e.g. the first and second held-out
     demonstration of a task). Selecting a step by the lowest loss and reporting that loss on the same frames
     is optimistic (the minimum of noisy estimates); here the step is chosen on one fold and the loss
-    measured on the other, both ways. Returns per prompt the measured loss, the base loss on the same
-    frames, and their frame count (NaN, NaN, 0 where a prompt has no frames in one of the folds).
+    measured on the other, both ways. With ``shared`` one step is chosen for all prompts, by the mean loss
+    of all the choosing fold's frames (``select="heldout_shared"``). Returns per prompt the measured loss,
+    the base loss on the same frames, and their frame count (NaN, NaN, 0 where a prompt has no frames in
+    one of the folds).
     """
     history = np.asarray(history, dtype=np.float64)
     rows, folds = np.asarray(rows, dtype=np.int64), np.asarray(folds, dtype=np.int64)
@@ -660,6 +678,8 @@ def crossfit_selection(
         # mean loss of every (step, prompt) on the choosing fold; the lowest one's step (ties: the earliest)
         sums = np.stack([np.bincount(rows[pick], weights=h[pick], minlength=num_prompts) for h in history])
         step = np.argmin(np.where(n_pick > 0, sums / np.maximum(n_pick, 1), np.inf), axis=0)
+        if shared:
+            step = np.full(num_prompts, np.argmin(history[:, pick].mean(axis=1)) if pick.any() else 0)
         m_idx = np.flatnonzero(meas)
         measured = np.bincount(rows[m_idx], weights=history[step[rows[m_idx]], m_idx], minlength=num_prompts)
         at_base = np.bincount(rows[m_idx], weights=history[0, m_idx], minlength=num_prompts)
@@ -685,8 +705,14 @@ def _eval_record(step: int, now: np.ndarray, base: np.ndarray, ev: FixedEval) ->
     }
 
 
-def _save(folder: Path, step, bank, opt, gen, meta, log, eval_log, best, best_loss, best_step, history) -> None:
-    tensors = {"prompts": bank.prompts.detach().cpu(), "best": best.detach().cpu()}
+def _shared_step(eval_log: list[dict]) -> int:
+    """The evaluated step whose loss over all evaluation frames is lowest (ties: the earliest; 0 without any)."""
+    scored = [(e["loss"], i) for i, e in enumerate(eval_log) if e.get("loss") is not None]
+    return int(eval_log[min(scored)[1]]["step"]) if scored else 0
+
+
+def _save(folder: Path, step, bank, opt, gen, meta, log, eval_log, best, best_loss, best_step, history, shared) -> None:
+    tensors = {"prompts": bank.prompts.detach().cpu(), "best": best.detach().cpu(), "shared": shared.detach().cpu()}
     if history is not None:
         tensors["history"] = torch.from_numpy(np.stack(history).astype(np.float32))
     info = dict(
@@ -713,6 +739,7 @@ def _load(folder: Path, bank, opt, gen, meta):
     best_loss = np.array([np.nan if x is None else x for x in info["best_loss"]], dtype=np.float64)
     # a state written before the per-frame history was kept resumes without the cross-fitted estimate
     history = [h.numpy() for h in t["history"]] if "history" in t else None
+    shared = t["shared"].to(bank.prompts.device) if "shared" in t else None
     return (
         int(info["step"]),
         list(info.get("log", [])),
@@ -721,6 +748,7 @@ def _load(folder: Path, bank, opt, gen, meta):
         best_loss,
         np.asarray(info["best_step"], dtype=np.int64),
         history,
+        shared,
     )
 
 
