@@ -18,8 +18,7 @@ import datetime as _dt
 import sys
 from pathlib import Path
 
-from mapvla.eval.stats import pair_key
-from mapvla.experiments.pooling import read_blocks
+from mapvla.experiments.pooling import pooled_episodes
 from mapvla.experiments.report import blend_gap_markdown, blend_gap_stats, per_task_successes
 from mapvla.shared.errors import InputError
 from mapvla.shared.io import write_json, write_text
@@ -37,19 +36,9 @@ def main(argv: list[str] | None = None) -> int:
     if a.init and a.init[0] > a.init[1]:
         p.error(f"--init {a.init[0]} {a.init[1]}: FIRST is after LAST")
     try:
-        blocks = read_blocks(a.folders)
+        eps = pooled_episodes(a.folders, tuple(a.init) if a.init else None)
     except InputError as e:
         p.error(str(e))
-    eps, seen = [], {}
-    for folder, records in blocks.items():
-        for e in records:
-            if a.init and not a.init[0] <= int(e["trial"]) <= a.init[1]:
-                continue
-            key = (e.get("variant"), *pair_key(e))
-            if key in seen and seen[key] != folder:
-                p.error(f"{e.get('variant')} on (task, init, seed) {pair_key(e)} is in both {seen[key]} and {folder}")
-            seen[key] = folder
-            eps.append(e)
     present = {e.get("variant") for e in eps}
     for v in a.variants:
         if not any(e.get("variant") == v and e.get("d_base") for e in eps):

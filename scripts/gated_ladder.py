@@ -22,8 +22,8 @@ import sys
 from pathlib import Path
 
 from mapvla.eval.runner import summarize
-from mapvla.eval.stats import compare_variants, pair_key
-from mapvla.experiments.pooling import read_blocks
+from mapvla.eval.stats import compare_variants
+from mapvla.experiments.pooling import pooled_episodes
 from mapvla.experiments.screen import ScreenError, changed_tasks, compose_gated_arm
 from mapvla.offline.library import MANIFEST
 from mapvla.shared.errors import InputError
@@ -54,19 +54,9 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--gated {a.gated}: not a gated library ({e})")
     ids = {t["key"]: int(t["task_id"]) for t in tasks}
     try:
-        blocks = read_blocks(a.folders)
+        eps = pooled_episodes(a.folders, tuple(a.init) if a.init else None)
     except InputError as e:
         p.error(str(e))
-    eps, seen = [], {}
-    for folder, records in blocks.items():
-        for r in records:
-            key = (r.get("variant"), *pair_key(r))
-            if key in seen:
-                p.error(f"{folder}: episode {key} (variant, task, init state, seed) is also in {seen[key]}")
-            seen[key] = folder
-            eps.append(r)
-    if a.init:
-        eps = [r for r in eps if a.init[0] <= int(r.get("init_state", r.get("trial"))) <= a.init[1]]
     base = a.base or f"base{a.suffix}"
     src = {lvl: f"{lvl}+{a.source_tag}{a.suffix}" for lvl in ("universal", "task", "stage", "mapvla")}
     gat = {lvl: f"{lvl}+{a.gated_tag}{a.suffix}" for lvl in ("universal", "task", "stage", "mapvla")}

@@ -176,4 +176,4 @@ def test_an_episode_in_two_folders_is_refused(tmp_path, capsys):
     _write(b, [_rec("mapvla", 0, 30, False, q=2)])
     with pytest.raises(SystemExit):
         blend_gap.main([str(a), str(b), "--variants", "mapvla"])
-    assert "is in both" in capsys.readouterr().err
+    assert "is also in" in capsys.readouterr().err

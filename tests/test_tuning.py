@@ -152,18 +152,21 @@ def test_balanced_batches_draw_groups_uniformly():
     assert abs(np.mean(groups[idx] == 0) - 0.9) < 0.03
 
 
-def test_heldout_selection_never_ends_above_base(policy, tiny_frames, tmp_path):
-    """With select='heldout' every prompt is taken at its lowest held-out loss (step 0 = the base)."""
+def _shifted_with_heldout(policy, tiny_frames):
+    """Stage 1 of every task shifted (a thing to learn), on the tuning frames and on four held-out demos (two
+    per task: the two folds of the cross-fitted estimate)."""
     from conftest import synthetic_episodes
 
     lay = PromptLayout("stage", (2, 2))
     frames = shifted_frames(tiny_frames, stage=1, shift=0.8)
-    held = shifted_frames(
-        # two held-out demos per task: the two folds of the cross-fitted estimate
-        FrameSet.from_episodes(synthetic_episodes(4, seed=9), policy.config.cameras, resize=policy.frame_transform()),
-        stage=1,
-        shift=0.8,
-    )
+    demos = synthetic_episodes(4, seed=9)
+    held = FrameSet.from_episodes(demos, policy.config.cameras, resize=policy.frame_transform())
+    return lay, frames, shifted_frames(held, stage=1, shift=0.8)
+
+
+def test_heldout_selection_never_ends_above_base(policy, tiny_frames, tmp_path):
+    """With select='heldout' every prompt is taken at its lowest held-out loss (step 0 = the base)."""
+    lay, frames, held = _shifted_with_heldout(policy, tiny_frames)
     cfg = TuneConfig(steps=40, batch_size=8, lr=3e-2, warmup_steps=2, eval_every=10, select="heldout")
     res = tune_prompts(
         policy,
@@ -217,16 +220,9 @@ def test_heldout_selection_never_ends_above_base(policy, tiny_frames, tmp_path):
 def test_shared_selection_keeps_every_prompt_at_one_step(policy, tiny_frames, tmp_path):
     """select='heldout_shared': every prompt at the evaluated step whose loss over all held-out frames is
     lowest; the prompts are those of that step (measured again on the same draws); a resumed run agrees."""
-    from conftest import synthetic_episodes
     from mapvla.offline import tuning
 
-    lay = PromptLayout("stage", (2, 2))
-    frames = shifted_frames(tiny_frames, stage=1, shift=0.8)
-    held = shifted_frames(
-        FrameSet.from_episodes(synthetic_episodes(4, seed=9), policy.config.cameras, resize=policy.frame_transform()),
-        stage=1,
-        shift=0.8,
-    )
+    lay, frames, held = _shifted_with_heldout(policy, tiny_frames)
     cfg = TuneConfig(steps=40, batch_size=8, lr=3e-2, warmup_steps=2, eval_every=10, select="heldout_shared")
     args = (policy, frames, lay.index(frames.task, frames.stages), lay.num_prompts, cfg)
     kw = dict(progress=False, heldout=held, heldout_index=lay.index(held.task, held.stages))

@@ -82,6 +82,22 @@ def read_blocks(folders: Sequence[str | os.PathLike]) -> dict[str, list[dict]]:
     return {str(f): read_episodes(Path(f) / EPISODES) for f in folders}
 
 
+def pooled_episodes(folders: Sequence[str | os.PathLike], init: tuple[int, int] | None = None) -> list[dict]:
+    """Every folder's episode records in one list, only init states ``init[0]..init[1]`` when given. An episode
+    (variant, task, init state, seed) found twice, in one folder or two, is refused: pooled, it would count twice."""
+    eps, seen = [], {}
+    for folder, records in read_blocks(folders).items():
+        for r in records:
+            if init is not None and not init[0] <= int(r.get("init_state", r.get("trial"))) <= init[1]:
+                continue
+            key = (r.get("variant"), *pair_key(r))
+            if key in seen:
+                raise InputError(f"{folder}: episode {key} (variant, task, init state, seed) is also in {seen[key]}")
+            seen[key] = folder
+            eps.append(r)
+    return eps
+
+
 def pool(blocks: Mapping[str, Sequence[Mapping]], pairs: Sequence[tuple[str, str]]) -> list[dict]:
     """One row per comparison (baseline, variant): the pooled figures, the pairs per folder and each folder's
     machines; ``mixed_machines`` names a folder whose pairs ran on more than one arithmetic (CPU or software; a
