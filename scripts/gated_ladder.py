@@ -8,7 +8,8 @@ changed the prompts (:func:`mapvla.experiments.screen.compose_gated_arm`):
 
 Several folders pool their episodes (blocks of other init states; an episode in two folders is refused).
 ``--universal NAME`` puts another variant on the universal rung (a universal prompt tuned apart and rolled out
-beside the ladder) in place of the gated library's own. Every comparison is paired on (task, init state,
+beside the ladder) in place of the gated library's own; ``--against VARIANT ...`` adds the gated MAP-VLA arm
+against other variants (another library's MAP-VLA on the same pairs). Every comparison is paired on (task, init state,
 seed); the repeat check counts, on tasks the gate left alone but the gated variant also ran, how often the two
 variants' episodes agree. Below the table: every arm's successes per task.
 """
@@ -44,6 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--base", default=None, help="the base variant (default: base + suffix)")
     p.add_argument("--universal", default=None, help="the universal rung's variant (default: the gated one)")
     p.add_argument("--init", type=int, nargs=2, metavar=("FIRST", "LAST"), help="only these init states")
+    p.add_argument(
+        "--against", nargs="*", default=[], metavar="VARIANT", help="also compare the gated MAP-VLA arm with these"
+    )
     p.add_argument("--json", type=Path)
     p.add_argument("--markdown", type=Path)
     a = p.parse_args(argv)
@@ -88,8 +92,14 @@ def main(argv: list[str] | None = None) -> int:
     for x, y in pairs:
         c = compare_variants(records, arms[x], arms[y])
         rows.append((f"{y} vs {x}", c))
-    c = compare_variants(records, src["task"], arms["task"])
-    rows.append(("task, gated vs ungated", c))
+    records += [r for r in eps if r.get("variant") in (src["stage"], src["mapvla"])]
+    for lvl in ("task", "stage", "mapvla"):
+        rows.append((f"{lvl}, gated vs ungated", compare_variants(records, src[lvl], arms[lvl])))
+    for other in a.against:
+        if not any(r.get("variant") == other for r in eps):
+            p.error(f"--against {other}: no episodes of that variant in {[str(f) for f in a.folders]}")
+        records += [r for r in eps if r.get("variant") == other]
+        rows.append((f"gated MAP-VLA vs {other}", compare_variants(records, other, arms["mapvla"])))
     lines = [
         f"Gated ladder, {', '.join(map(str, a.folders))}"
         + (f", init {a.init[0]}-{a.init[1]}" if a.init else "")
@@ -127,7 +137,8 @@ def main(argv: list[str] | None = None) -> int:
     cells = summarize(records)
     per_task = {
         name: {t: [c.successes, c.trials] for t, c in cells.get(name, {}).items()}
-        for name in dict.fromkeys([*arms.values(), src["task"]])
+        for name in dict.fromkeys([*arms.values(), src["task"], src["stage"], src["mapvla"], *a.against])
+        if name in cells
     }
     lines += ["", "successes per task (successes/episodes):"]
     for name, counts in per_task.items():

@@ -315,6 +315,15 @@ def test_gated_ladder_script(saved, tmp_path, capsys):
     rows = json.loads((tmp_path / "l.json").read_text())["rows"]
     assert rows[0]["label"] == "universal vs base" and rows[0]["pairs"] == 30
     assert "- task+gated: 0:6/10 1:6/10 2:6/10 (total 18/30)" in out
+    # the gate left the stage prompts alone: gated and ungated stage and MAP-VLA arms are the same episodes
+    assert "| stage, gated vs ungated | 30 | 21 vs 21 | +0.0" in out
+    assert "| mapvla, gated vs ungated | 30 | 21 vs 21 | +0.0" in out
+    # --against: the gated MAP-VLA arm against another variant on the same pairs, or a one-line refusal
+    assert script.main([*args, "--against", "base+ns0"]) == 0
+    assert "| gated MAP-VLA vs base+ns0 | 30 | 21 vs 15 | +20.0" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        script.main([*args, "--against", "mapvla+other+ns0"])
+    assert "--against mapvla+other+ns0: no episodes of that variant" in capsys.readouterr().err
     # the same episodes split over two folders pool to the same ladder; an episode in both is refused
     lo, hi = tmp_path / "lo", tmp_path / "hi"
     lines = (folder / "episodes.jsonl").read_text().splitlines()
