@@ -553,10 +553,10 @@ def blend_gap_markdown(rows: dict[str, dict]) -> str:
 
 
 def per_task_successes(episodes: list[dict], variant: str, tasks: Sequence[int]) -> tuple[list[int], int, int]:
-    """``(successes per task in ``tasks`` order, successes, episodes)`` of ``variant``."""
-    eps = [e for e in episodes if e.get("variant") == variant]
-    per = [sum(bool(e.get("success")) for e in eps if e.get("task") == t) for t in tasks]
-    return per, sum(bool(e.get("success")) for e in eps), len(eps)
+    """``(successes per task in ``tasks`` order, successes, episodes)`` of ``variant`` (from :func:`summarize`)."""
+    cells = summarize([e for e in episodes if e.get("variant") == variant]).get(variant, {})
+    per = [cells[t].successes if t in cells else 0 for t in tasks]
+    return per, sum(c.successes for c in cells.values()), sum(c.trials for c in cells.values())
 
 
 # The ensemble options recomputed on the logged queries: (label, temperature, per-dimension weighting)

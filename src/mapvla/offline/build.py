@@ -31,7 +31,7 @@ from mapvla.offline.alignment import align_labels
 from mapvla.offline.library import MemoryLibrary, TaskMemory, library_digest
 from mapvla.offline.prompts import GRANULARITIES, PromptLayout
 from mapvla.offline.task_segmentation import segment_task
-from mapvla.offline.tuning import PrefixCache, TuneConfig, tune_prompts
+from mapvla.offline.tuning import HELDOUT_SELECT, PrefixCache, TuneConfig, tune_prompts
 from mapvla.policies.base import VLAPolicy
 from mapvla.shared.errors import InputError
 from mapvla.shared.features import DEFAULT_RETRIEVAL_FEATURES, DEFAULT_SEGMENTATION_FEATURES, StateFeatures
@@ -325,7 +325,7 @@ def build_memory(
     """
     out = Path(out_dir)
     heldout = list(heldout or [])
-    if config.tune.select in ("heldout", "heldout_shared") and not heldout:
+    if config.tune.select in HELDOUT_SELECT and not heldout:
         raise InputError(
             f"TuneConfig.select={config.tune.select!r} needs held-out demonstrations (build_memory(..., heldout=...))"
         )

@@ -66,6 +66,7 @@ BALANCE = ("stage", "task", "none")
 # reveals the target), so only "chunk" measures what the deterministic sampler does.
 OBJECTIVES = ("flow", "chunk")
 SELECT = ("last", "heldout", "heldout_shared")
+HELDOUT_SELECT = ("heldout", "heldout_shared")  # the selections that need held-out frames
 STATE_NAME = "tune_state"
 
 
@@ -455,7 +456,7 @@ def tune_prompts(
             raise InputError(f"heldout frames need heldout_index of shape ({len(heldout)},)")
         if len(heldout_index) and (heldout_index.min() < 0 or heldout_index.max() >= num_prompts):
             raise InputError(f"heldout_index values must lie in 0..{num_prompts - 1}")
-    elif cfg.select in ("heldout", "heldout_shared"):
+    elif cfg.select in HELDOUT_SELECT:
         raise InputError(f"TuneConfig.select={cfg.select!r} needs held-out frames (tune_prompts(..., heldout=...))")
     if cfg.objective == "chunk" and not callable(getattr(policy, "sampled_chunk_loss_multi", None)):
         raise InputError(
@@ -591,10 +592,11 @@ def tune_prompts(
                     sel = torch.from_numpy(np.flatnonzero(better))
                     best[sel] = bank.prompts.detach()[sel].clone()
                     best_loss[better], best_step[better] = now[better], step
-                if _shared_step(eval_log) == step:
+                if cfg.select == "heldout_shared" and _shared_step(eval_log) == step:
                     shared, shared_step = bank.prompts.detach().clone(), step
             if state is not None and ((cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or step == cfg.steps):
-                _save(state, step, bank, opt, gen, meta, log, eval_log, best, best_loss, best_step, history, shared)
+                kept = shared if cfg.select == "heldout_shared" else None
+                _save(state, step, bank, opt, gen, meta, log, eval_log, best, best_loss, best_step, history, kept)
     finally:
         bar.close()
     last = bank.prompts.detach().cpu().clone()
@@ -614,7 +616,7 @@ def tune_prompts(
         final = ev.per_prompt(ev.frame_losses(chosen))
     frames_pp = np.bincount(prompt_index, minlength=num_prompts)
     cf = None
-    if cfg.select in ("heldout", "heldout_shared") and history is not None and len(history) > 1:
+    if cfg.select in HELDOUT_SELECT and history is not None and len(history) > 1:
         cf = crossfit_selection(
             np.stack(history), ev.rows, ev.folds, num_prompts, shared=cfg.select == "heldout_shared"
         )
@@ -675,11 +677,13 @@ def crossfit_selection(
         n_pick = np.bincount(rows[pick], minlength=num_prompts)
         n_meas = np.bincount(rows[meas], minlength=num_prompts)
         ok = (n_pick > 0) & (n_meas > 0)  # the same for both folds: the prompt has frames in each
-        # mean loss of every (step, prompt) on the choosing fold; the lowest one's step (ties: the earliest)
-        sums = np.stack([np.bincount(rows[pick], weights=h[pick], minlength=num_prompts) for h in history])
-        step = np.argmin(np.where(n_pick > 0, sums / np.maximum(n_pick, 1), np.inf), axis=0)
+        # the step of the lowest mean loss on the choosing fold (ties: the earliest): over all its frames when
+        # shared, else per prompt
         if shared:
             step = np.full(num_prompts, np.argmin(history[:, pick].mean(axis=1)) if pick.any() else 0)
+        else:
+            sums = np.stack([np.bincount(rows[pick], weights=h[pick], minlength=num_prompts) for h in history])
+            step = np.argmin(np.where(n_pick > 0, sums / np.maximum(n_pick, 1), np.inf), axis=0)
         m_idx = np.flatnonzero(meas)
         measured = np.bincount(rows[m_idx], weights=history[step[rows[m_idx]], m_idx], minlength=num_prompts)
         at_base = np.bincount(rows[m_idx], weights=history[0, m_idx], minlength=num_prompts)
@@ -712,7 +716,9 @@ def _shared_step(eval_log: list[dict]) -> int:
 
 
 def _save(folder: Path, step, bank, opt, gen, meta, log, eval_log, best, best_loss, best_step, history, shared) -> None:
-    tensors = {"prompts": bank.prompts.detach().cpu(), "best": best.detach().cpu(), "shared": shared.detach().cpu()}
+    tensors = {"prompts": bank.prompts.detach().cpu(), "best": best.detach().cpu()}
+    if shared is not None:  # only under select="heldout_shared"
+        tensors["shared"] = shared.detach().cpu()
     if history is not None:
         tensors["history"] = torch.from_numpy(np.stack(history).astype(np.float32))
     info = dict(
