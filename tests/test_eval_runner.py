@@ -18,6 +18,7 @@ from mapvla.eval.runner import (
     Variant,
     check_evaluation,
     evaluate,
+    placement_seed,
     plan_units,
     protocol_identity,
     read_episodes,
@@ -56,6 +57,7 @@ def check(variants=(BASE,), out=None, **protocol):
         ({"replan": 0}, r"protocol.replan: 0; must be >= 1"),
         ({"max_steps": 0}, r"protocol.max_steps: 0"),
         ({"first_trial": -2}, r"protocol.first_trial: -2"),
+        ({"placements": "random"}, r"protocol.placements: 'random' is unknown; allowed: suite, sampled"),
     ],
 )
 def test_protocol_mistakes_are_one_line_errors(protocol, message):
@@ -115,6 +117,44 @@ def test_init_state_selection():
     assert "init states 4..5" in Protocol(trials=2, first_trial=4).describe()
 
 
+def test_sampled_placements_reach_past_the_suites_init_states():
+    from mapvla.experts.collect import attempt_seed
+
+    check(placements="sampled", trials=200, first_trial=40)  # no suite limit: placement i is drawn, not stored
+    with pytest.raises(EvaluationError, match="reaches init state 239"):
+        check(placements="suite", trials=200, first_trial=40)
+    assert "sampled placements 40..239" in Protocol(trials=200, first_trial=40, placements="sampled").describe()
+    seeds = {(t, i): placement_seed(t, i) for t in range(10) for i in range(500)}
+    assert len(set(seeds.values())) == len(seeds) and all(0 <= s < 2**31 for s in seeds.values())
+    assert seeds[(3, 7)] == placement_seed(3, 7)  # a function of (task, trial) alone: every variant and seed agree
+    # never a demonstration's placement, whatever seed the collection ran with
+    collected = {attempt_seed(c, t, a) for c in range(4) for t in range(10) for a in range(500)}
+    assert not collected & set(seeds.values())
+
+
+def test_the_worker_starts_a_sampled_trial_from_its_placement(monkeypatch):
+    import mapvla.envs.perturbations as perturbations
+    import mapvla.eval.rollout as rollout
+    from mapvla.eval.rollout import EpisodeResult
+    from mapvla.eval.runner import EvalWorker
+
+    calls = []
+
+    def fake_run_episode(env, agent, **kw):
+        calls.append(kw)
+        return EpisodeResult(success=True, steps=1, partial=True, goals_reached=[True], queries=1)
+
+    monkeypatch.setattr(rollout, "run_episode", fake_run_episode)
+    monkeypatch.setattr(perturbations, "get_perturbation", lambda name: None)
+    for placements, expected in (("sampled", placement_seed(5, 12)), ("suite", None)):
+        worker = EvalWorker(EvalJob((BASE,), Protocol(tasks=(5,), placements=placements)))
+        monkeypatch.setattr(worker, "_env", lambda task: type("E", (), {"identity": "t"})())
+        monkeypatch.setattr(worker, "_agent", lambda v: (object(), False))
+        rec = worker.run(Unit("base", 5, 7, 12))
+        assert calls[-1]["placement_seed"] == expected and calls[-1]["init_state"] == 12 and calls[-1]["seed"] == 7
+        assert (rec["trial"], rec["success"]) == (12, True)
+
+
 def _folder_with_one_episode(out: Path, protocol: Protocol, variants=(BASE,)) -> None:
     from mapvla.eval.runner import _write_protocol
 
@@ -134,6 +174,9 @@ def test_a_folder_of_another_protocol_is_refused(tmp_path):
         check(out=out, replan=1)
     with pytest.raises(EvaluationError, match=r"protocol.image_size: stored 128, now 64"):
         check(out=out, image_size=64)
+    # trial i of sampled placements is another start than the suite's init state i: never one folder
+    with pytest.raises(EvaluationError, match=r"protocol.placements: stored 'suite', now 'sampled'"):
+        check(out=out, placements="sampled")
     with pytest.raises(EvaluationError, match=r"variant 'base' was evaluated there with another mode"):
         check([Variant("base", POLICY, "task", LIBRARY)], out=out)
     check([BASE, MAPVLA], out=out)  # a new variant joins the folder
@@ -200,9 +243,17 @@ def test_protocol_json_of_an_older_run_is_understood(tmp_path):
     out = tmp_path / "old"
     out.mkdir()
     old = {"protocol": {**asdict(Protocol(tasks=(5,), replan=5)), "tasks": [5], "seeds": [7]}, "variants": []}
-    del old["protocol"]["first_trial"], old["protocol"]["init_states"]  # fields an older version lacked
+    # fields an older version lacked
+    del old["protocol"]["first_trial"], old["protocol"]["init_states"], old["protocol"]["placements"]
     (out / "protocol.json").write_text(json.dumps(old))
     (out / EPISODES).write_text(json.dumps({"variant": "base", "task": 5, "seed": 7, "trial": 0, "success": 1}) + "\n")
+    check(out=out)
+    with pytest.raises(EvaluationError, match="protocol.placements: stored 'suite', now 'sampled'"):
+        check(out=out, placements="sampled")
+    # a stored identity written before placements existed: its episodes ran from the suite's init states
+    ident = protocol_identity(old["protocol"])
+    del ident["placements"]
+    (out / "protocol.json").write_text(json.dumps({**old, "identity": ident}))
     check(out=out)
     with pytest.raises(EvaluationError, match="protocol.suite: stored 'libero_10', now 'libero_90'"):
         check_evaluation([BASE], Protocol(suite="libero_90", tasks=(5,)), out, init_states=COUNTS)

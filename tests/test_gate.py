@@ -117,7 +117,14 @@ def test_gate_refuses_a_screen_without_every_arm_and_task():
 
 
 # ----------------------------------------------------------------------------------------- the screen folder
-def write_screen(folder: Path, library: str, outcomes: dict[str, dict[int, list[bool]]], first: int = 40, **extra):
+def write_screen(
+    folder: Path,
+    library: str,
+    outcomes: dict[str, dict[int, list[bool]]],
+    first: int = 40,
+    placements: str = "suite",
+    **extra,
+):
     folder.mkdir(parents=True, exist_ok=True)
     variants = [
         Variant(name="base+ns0", policy="ckpt", mode="base", noise_scale=0.0),
@@ -127,7 +134,8 @@ def write_screen(folder: Path, library: str, outcomes: dict[str, dict[int, list[
         ),
     ]
     n = max(len(v) for per in outcomes.values() for v in per.values())
-    protocol = Protocol(tasks=tuple(sorted(next(iter(outcomes.values())))), trials=n, seeds=(7,), first_trial=first)
+    tasks = tuple(sorted(next(iter(outcomes.values()))))
+    protocol = Protocol(tasks=tasks, trials=n, seeds=(7,), first_trial=first, placements=placements)
     _write_protocol(folder, variants, protocol)
     names = {"base": "base+ns0", **{g: f"{g}+x+ns0" for g in ("universal", "task", "stage")}}
     with open(folder / "episodes.jsonl", "w") as f:
@@ -240,6 +248,20 @@ def test_cli_gate_prompts(saved, tmp_path, capsys):
     assert _screen_overlap_note(str(tmp_path / "g"), ["base"], proto) is None
     assert _screen_overlap_note(str(tmp_path / "g"), ["stage"], Protocol(trials=10, first_trial=35, seeds=(8,))) is None
     assert _screen_overlap_note(str(path), ["stage"], proto) is None  # an ungated library
+    assert back_settings(tmp_path / "g")["placements"] == "suite"
+    # a screen on sampled placements: recorded as such, and only a sampled evaluation of those trials overlaps
+    write_screen(tmp_path / "sampled", str(path), all_arms({t: [True] * 5 for t in range(3)}), placements="sampled")
+    main(["gate-prompts", "--library", str(path), "--screen", str(tmp_path / "sampled"), "--out", str(tmp_path / "s")])
+    assert "screen: sampled placements 40..44" in capsys.readouterr().out
+    assert back_settings(tmp_path / "s")["placements"] == "sampled"
+    assert _screen_overlap_note(str(tmp_path / "s"), ["stage"], proto) is None  # suite init states 35..44
+    sampled = Protocol(trials=10, first_trial=35, placements="sampled")
+    note = _screen_overlap_note(str(tmp_path / "s"), ["stage"], sampled)
+    assert note is not None and "gated on sampled placements [40, 41, 42, 43, 44]" in note
+
+
+def back_settings(folder: Path) -> dict:
+    return MemoryLibrary.load(folder).settings["gate"]
 
 
 def test_compose_gated_arm_takes_changed_tasks_from_the_gated_variant():

@@ -30,3 +30,28 @@ def test_reset_does_not_depend_on_earlier_resets():
         np.testing.assert_array_equal(first[1], again[1])
     finally:
         env.close()
+
+
+@pytest.mark.libero
+def test_a_sampled_placement_is_its_own_start_and_repeats():
+    # trial i of protocol.placements="sampled": LIBERO's reset seeded by placement_seed(task, i)
+    from mapvla.envs.libero.env import LiberoConfig, LiberoEnv
+    from mapvla.eval.runner import placement_seed
+
+    env = LiberoEnv(LiberoConfig(task_id=5, cameras=("agentview",), image_size=32, num_wait_steps=0))
+    try:
+        n = env.robosuite_env.sim.model.nq
+
+        def start(trial):
+            env.reset(init_state=None, seed=placement_seed(5, trial), render=False)
+            return env.get_sim_state()[1 : 1 + n].copy()  # qpos: robot and object poses
+
+        first = start(0)
+        start(1)
+        np.testing.assert_array_equal(start(0), first)  # a function of (task, trial) alone
+        assert not np.allclose(start(1), first)
+        suite = np.stack([env.init_state(i)[1 : 1 + n] for i in range(env.num_init_states)])
+        # not one of the suite's fixed init states (objects more than 1 mm away from each)
+        assert np.abs(suite - first).max(axis=1).min() > 1e-3
+    finally:
+        env.close()

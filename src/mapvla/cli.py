@@ -243,13 +243,17 @@ def _screen_overlap_note(library: str | None, modes: list, protocol) -> str | No
         gate = settings.get("gate")
         screened = {int(i) for i in gate["init_states"]}
         seeds = {int(s) for s in gate["seeds"]}
+        placements = gate.get("placements", "suite")
     except (ValueError, TypeError, AttributeError, KeyError):
+        return None
+    if placements != protocol.placements:  # sampled placement i is not the suite's init state i
         return None
     both = sorted(screened & set(protocol.trial_ids()))
     if not both or not seeds & set(protocol.seeds):
         return None
     return (
-        f"note: {manifest}: prompts gated on init states {both} (settings.gate.init_states), which this run also "
+        f"note: {manifest}: prompts gated on {'sampled placements' if placements == 'sampled' else 'init states'} "
+        f"{both} (settings.gate.init_states), which this run also "
         "evaluates: those episodes are not held out"
     )
 
@@ -314,10 +318,11 @@ def cmd_gate_prompts(a: argparse.Namespace) -> None:
     print(render_decisions(gated, decisions, screen))
     g = gated.settings["gate"]
     replaced = sum(not d.kept for d in decisions)
+    noun = "sampled placements" if g.get("placements", "suite") == "sampled" else "init states"
     print(
-        f"gated library: {a.out} ({replaced} of {len(decisions)} prompts replaced; screen: init states "
+        f"gated library: {a.out} ({replaced} of {len(decisions)} prompts replaced; screen: {noun} "
         f"{g['init_states'][0]}..{g['init_states'][-1]}, seeds {g['seeds']}, {g['episodes_per_arm']} episodes per arm; "
-        "keep these init states out of its evaluations)"
+        f"keep these {noun} out of its evaluations)"
     )
 
 

@@ -55,17 +55,23 @@ def run_episode(
     task: str | int | None,
     init_state: int,
     seed: int,
+    placement_seed: int | None = None,
     replan: int = 5,
     max_steps: int | None = None,
     video: list | None = None,
 ) -> EpisodeResult:
-    """Run one trial from evaluation init state ``init_state``. With ``video`` (a list), append one frame per step
-    as ``(images, info)`` where ``info`` has the current stage and alpha."""
+    """Run one trial from evaluation init state ``init_state``, or, with ``placement_seed``, from the fresh
+    object placement LIBERO's reset draws with that seed (``init_state`` then only keys the policy's noise).
+    With ``video`` (a list), append one frame per step as ``(images, info)`` where ``info`` has the current
+    stage and alpha."""
     from mapvla.envs.libero.env import SimulatorError
 
     t0 = time.time()
     max_steps = env.max_steps if max_steps is None else max_steps
-    obs = env.reset(init_state=init_state, seed=seed, render=True)
+    if placement_seed is None:
+        obs = env.reset(init_state=init_state, seed=seed, render=True)
+    else:
+        obs = env.reset(init_state=None, seed=placement_seed, render=True)
     agent.reset(task, seed=seed * 100003 + init_state)
     n_goals = len(env.goal_progress())
     reached = [False] * n_goals

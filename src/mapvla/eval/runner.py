@@ -2,16 +2,18 @@
 
 Every episode is one unit ``(variant, task, seed, trial)``; trial ``i`` starts from the suite's evaluation
 init state ``i`` (the protocol chooses which: ``trials`` of them from ``first_trial`` on, or an explicit list
-``init_states``). The units run on :mod:`mapvla.jobs` (backends ``inline``, ``process``, ``ray``): each
-worker keeps a simulator per task and the loaded policies and libraries from one episode to the next, each
-finished episode is appended to ``episodes.jsonl`` at once, and a re-run skips the episodes already there,
-so a killed evaluation resumes where it stopped, on any backend. A worker that dies during an episode gets
-that episode run again (``retries`` times), then an error record (``success: false``, ``error`` set) stands
-in for it and the other episodes go on.
+``init_states``), or, with ``placements="sampled"``, from fresh object placement ``i`` of the task: LIBERO's
+own reset seeded by :func:`placement_seed` (task, i), so as many paired trials as wanted beyond the suite's 50
+fixed init states, never the collection's placements. The units run on :mod:`mapvla.jobs` (backends
+``inline``, ``process``, ``ray``): each worker keeps a simulator per task and the loaded policies and
+libraries from one episode to the next, each finished episode is appended to ``episodes.jsonl`` at once, and a
+re-run skips the episodes already there, so a killed evaluation resumes where it stopped, on any backend. A
+worker that dies during an episode gets that episode run again (``retries`` times), then an error record
+(``success: false``, ``error`` set) stands in for it and the other episodes go on.
 
 Everything a user can get wrong is checked before any worker starts (:func:`check_evaluation`), and an
 evaluation folder remembers its protocol (``protocol.json``): a folder holding episodes of another suite,
-replan interval, step limit, image size, wait steps, or another definition of a variant of the same name is
+replan interval, step limit, image size, wait steps, placements, or another definition of a variant of the same name is
 refused, never silently reused.
 """
 
@@ -45,6 +47,7 @@ __all__ = [
     "Variant",
     "check_evaluation",
     "evaluate",
+    "placement_seed",
     "plan_units",
     "protocol_identity",
     "read_episodes",
@@ -56,7 +59,21 @@ __all__ = [
 EPISODES = "episodes.jsonl"
 PROTOCOL = "protocol.json"
 #: Protocol fields that change the outcome of an episode: a folder's episodes are only extended with equal ones.
-IDENTITY_FIELDS = ("suite", "replan", "max_steps", "image_size", "num_wait_steps")
+IDENTITY_FIELDS = ("suite", "replan", "max_steps", "image_size", "num_wait_steps", "placements")
+#: Where a trial starts: the suite's fixed evaluation init states, or fresh seeded object placements.
+PLACEMENTS = ("suite", "sampled")
+# The first entropy word of every sampled placement's seed. Collection seeds are SeedSequence([seed, task,
+# attempt]) (three words, mapvla.experts.collect.attempt_seed): a four-word key is another stream whatever the
+# collection seed, so an evaluation placement is not a demonstration's placement.
+_PLACEMENT_KEY = (0x6D617076, 0x6C612D65)
+
+
+def placement_seed(task: int, trial: int) -> int:
+    """The environment seed of sampled placement ``trial`` of ``task`` (deterministic, < 2**31).
+
+    It does not depend on the evaluation seed: every seed, and every variant, of one trial starts from the
+    same placement (the seed then changes the policy's noise only)."""
+    return int(np.random.SeedSequence([*_PLACEMENT_KEY, int(task), int(trial)]).generate_state(1)[0] & 0x7FFFFFFF)
 
 
 class EvaluationError(InputError):
@@ -97,6 +114,9 @@ class Protocol:
     num_wait_steps: int = 10
     first_trial: int = 0  # the first init state of the range (run any slice: 10..19 is first_trial=10, trials=10)
     init_states: tuple[int, ...] = ()  # an explicit list of init states; when given, trials and first_trial are unused
+    # "suite": trial i is the suite's init state i (50 per libero_10 task); "sampled": trial i is fresh placement
+    # i, drawn by LIBERO's reset with placement_seed(task, i) (any number of them; no other run's init states)
+    placements: str = "suite"
 
     def trial_ids(self) -> list[int]:
         """The init states each task and seed runs, in order."""
@@ -106,10 +126,8 @@ class Protocol:
 
     def describe(self) -> str:
         ids = self.trial_ids()
-        if self.init_states:
-            which = f"init states {ids}"
-        else:
-            which = f"init states {ids[0]}..{ids[-1]}" if ids else "no init states"
+        noun = "sampled placements" if self.placements == "sampled" else "init states"
+        which = f"{noun} {ids}" if self.init_states else (f"{noun} {ids[0]}..{ids[-1]}" if ids else f"no {noun}")
         return (
             f"{self.suite}, tasks {list(self.tasks)}, {len(ids)} trials per task and seed ({which}), "
             f"seeds {list(self.seeds)}, replan every {self.replan} steps, "
@@ -240,6 +258,8 @@ def check_evaluation(
             raise EvaluationError(f"protocol.trials: {p.trials}; must be >= 1")
         if p.first_trial < 0:
             raise EvaluationError(f"protocol.first_trial: {p.first_trial}; must be >= 0")
+    if p.placements not in PLACEMENTS:
+        raise EvaluationError(f"protocol.placements: {p.placements!r} is unknown; allowed: {', '.join(PLACEMENTS)}")
     if p.replan < 1:
         raise EvaluationError(f"protocol.replan: {p.replan}; must be >= 1")
     if p.max_steps is not None and p.max_steps < 1:
@@ -298,7 +318,7 @@ def check_evaluation(
         if not 0 <= t < len(counts):
             raise EvaluationError(f"protocol.tasks: task {t} is out of range for {p.suite} (0..{len(counts) - 1})")
     ids = p.trial_ids()
-    for t in p.tasks:
+    for t in p.tasks if p.placements == "suite" else ():  # sampled placements have no upper end
         if max(ids) >= counts[t]:
             field_name = "init_states" if p.init_states else "trials"
             value = list(p.init_states) if p.init_states else f"{p.trials} from first_trial {p.first_trial}"
@@ -358,7 +378,8 @@ def _check_folder(out: Path, variants: Sequence[Variant], protocol: Protocol) ->
         raise EvaluationError(f"{ppath}: unreadable ({e}); evaluate into another folder") from None
     now = protocol_identity(protocol)
     for k in IDENTITY_FIELDS:
-        if stored_ident.get(k) != now[k]:
+        # a field added after a folder was written has the value every episode then ran with: its default
+        if stored_ident.get(k, getattr(Protocol, k)) != now[k]:
             raise EvaluationError(
                 f"{out}: holds episodes of another protocol (protocol.{k}: stored {stored_ident.get(k)!r}, "
                 f"now {now[k]!r}); use the stored value to resume, or evaluate into another folder"
@@ -570,6 +591,7 @@ class EvalWorker:
             task=(unit.task if v.server is not None else env.identity) if needs_task else None,
             init_state=unit.trial,
             seed=unit.seed,
+            placement_seed=placement_seed(unit.task, unit.trial) if p.placements == "sampled" else None,
             replan=p.replan,
             max_steps=p.max_steps,
         )

@@ -142,6 +142,8 @@ def read_screen(
     provenance = {
         "screen": str(folder),
         "suite": protocol.get("suite"),
+        # what the init states are: the suite's fixed ones, or sampled placements (mapvla.eval.runner)
+        "placements": protocol.get("placements", "suite"),
         "init_states": inits,
         "seeds": seeds,
         "episodes_per_arm": len(ref),
