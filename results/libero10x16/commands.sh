@@ -705,3 +705,74 @@ python scripts/pool_blocks.py $B/gated-30 --pairs $S --markdown $B/select-last/l
 python scripts/blend_gap.py $B/gated-30 --variants mapvla+c2fublast+ns0 mapvla+c2fub05+ns0 mapvla+gate+ns0 \
   --per-task base+ns0 universal+ub05+ns0 task+c2fublast+ns0 stage+c2fublast+ns0 mapvla+c2fublast+ns0 \
   task+c2fub05+ns0 stage+c2fub05+ns0 mapvla+c2fub05+ns0 --markdown $B/select-last/blend_30-39.md
+
+# 2026-12-25, 09:29-12:01 UTC (the same family-26 EPYC; runs/s34_*.sh; times in runs/s34.times): two more levers
+# on the chain with only its universal prompt bounded, each by a rule committed before its build:
+# $B/select-shared/rule.txt (b0646dd, 08:38) and $B/select-last-sb/rule.txt (0ff1f8b, authored 10:30:39).
+# (1) one held-out step per granularity: its task prompts were done at 08:57 (block above); the stage prompts
+# 09:29-09:48, 1 thread (runs/s33_shared.sh resumed), beside select-last's 45-49 stage arm at 1 worker (below);
+# copied (without tuning/) to artifacts/memory-libero10x16-c2f-ub05-shared (the same digest)
+mapvla build-memory --policy artifacts/pi0tiny-libero10x16/checkpoint --data runs/data/libero10 --holdout-per-task 2 \
+  --start-from artifacts/memory-libero10x16-u-task-b05 \
+  --memory.granularities task stage --memory.prompt_init coarser --memory.tune.steps 500 \
+  --memory.tune.select heldout_shared --memory.tune.lr 3e-4 --memory.tune.eval_every 50 --memory.tune.eval_frames 1024 \
+  --memory.tune.num_threads 1 --memory.tune.noise_scale 0 --memory.tune.objective chunk --memory.tune.flow_samples 1 \
+  --memory.tune.eval_flow_samples 1 --memory.tune.balance task --out runs/l10/memory-c2f-ub05-shared
+mapvla diagnose --library runs/l10/memory-c2f-ub05-shared --policy artifacts/pi0tiny-libero10x16/checkpoint \
+  --data runs/data/libero10 --episodes $H --noise-scale 0 --out $B/select-shared/c2f-ub05-shared_heldout.json  # 09:48-09:51
+# (2) stage-balanced batches at the last step: the same command with --memory.tune.select last
+# --memory.tune.balance stage --out runs/l10/memory-c2f-ub05-last-sb (10:30-11:03, 1 thread, beside the rollouts);
+# = artifacts/memory-libero10x16-c2f-ub05-last-sb; its diagnosis 11:04-11:07 (1 thread, beside the rollouts)
+mapvla diagnose --library runs/l10/memory-c2f-ub05-last-sb --policy artifacts/pi0tiny-libero10x16/checkpoint \
+  --data runs/data/libero10 --episodes $H --noise-scale 0 --out $B/select-last-sb/c2f-ub05-last-sb_heldout.json
+python scripts/open_loop_table.py --row c2f0 $B/universal-retune/c2f0_heldout.json $B/one-chain/c2f0_heldout_task_stage.json \
+  --row c2f-ub05 $B/one-chain-ub/c2f-ub05_heldout.json --row c2f-ub05-last $B/select-last/c2f-ub05-last_heldout.json \
+  --row c2f-ub05-shared $B/select-shared/c2f-ub05-shared_heldout.json --markdown $B/select-shared/open_loop.md
+python scripts/open_loop_table.py --row c2f0 $B/universal-retune/c2f0_heldout.json $B/one-chain/c2f0_heldout_task_stage.json \
+  --row c2f-ub05-last $B/select-last/c2f-ub05-last_heldout.json \
+  --row c2f-ub05-last-sb $B/select-last-sb/c2f-ub05-last-sb_heldout.json --markdown $B/select-last-sb/open_loop.md
+# Rollouts (S = 0, seed 7, all ten tasks) into runs/l10/eval/gated-30c and gated-45c (copies of $B/gated-30 and
+# $B/gated-45, copied back after); 2 workers, nice 5, one arm at a time, except the first (1 worker)
+E="--policy artifacts/pi0tiny-libero10x16/checkpoint --protocol.seeds 7 --workers 2 --noise-scale 0 --no-progress"
+ALL="--protocol.tasks 0 1 2 3 4 5 6 7 8 9"
+G30="--protocol.first_trial 30 --protocol.trials 10 --out runs/l10/eval/gated-30c"
+G45="--protocol.first_trial 45 --protocol.trials 5 --out runs/l10/eval/gated-45c"
+SH=runs/l10/memory-c2f-ub05-shared
+SB=runs/l10/memory-c2f-ub05-last-sb
+mapvla evaluate ${E/--workers 2/--workers 1} --library artifacts/memory-libero10x16-c2f-ub05-last --tag c2fublast \
+  --modes stage $ALL $G45                                                         # 09:29-09:47 (select-last's rule)
+mapvla evaluate $E --library $SH --tag c2fubshared --modes stage $ALL $G30        # 09:51-10:20
+mapvla evaluate $E --library $SH --tag c2fubshared --modes mapvla $ALL $G30       # 10:20-10:50
+mapvla evaluate $E --library $SH --tag c2fubshared --modes task $ALL $G30         # 10:50-11:19
+mapvla evaluate $E --library $SB --tag c2fublastsb --modes stage $ALL $G30        # 11:19-11:39
+mapvla evaluate $E --library $SH --tag c2fubshared --modes stage $ALL $G45        # 11:39-11:49
+mapvla evaluate $E --library $SH --tag c2fubshared --modes mapvla $ALL $G45       # 11:49-11:59
+mapvla evaluate $E --library $SH --tag c2fubshared --modes task $ALL $G45         # 11:59-12:01, stopped: 7 of 50
+# not run yet, by the two rules, in this order: the rest of $SH task on $G45; $SB mapvla, task on $G30; $SB stage, mapvla,
+# task on $G45; shared's screen on init 40-44 and gate
+# Tables (after copying the folders back)
+S="base+ns0:universal+ub05+ns0 universal+ub05+ns0:task+c2fubshared+ns0 task+c2fubshared+ns0:stage+c2fubshared+ns0
+  stage+c2fubshared+ns0:mapvla+c2fubshared+ns0 base+ns0:task+c2fubshared+ns0 base+ns0:stage+c2fubshared+ns0
+  base+ns0:mapvla+c2fubshared+ns0 task+c2fub05+ns0:task+c2fubshared+ns0 stage+c2fub05+ns0:stage+c2fubshared+ns0
+  mapvla+c2fub05+ns0:mapvla+c2fubshared+ns0 task+c2fublast+ns0:task+c2fubshared+ns0
+  stage+c2fublast+ns0:stage+c2fubshared+ns0 mapvla+c2fublast+ns0:mapvla+c2fubshared+ns0
+  mapvla+gate+ns0:mapvla+c2fubshared+ns0"
+python scripts/pool_blocks.py $B/gated-30 --pairs $S --markdown $B/select-shared/ladder_30-39.md --json $B/select-shared/ladder_30-39.json
+python scripts/blend_gap.py $B/gated-30 --variants mapvla+c2fubshared+ns0 mapvla+c2fub05+ns0 mapvla+c2fublast+ns0 \
+  --per-task base+ns0 universal+ub05+ns0 task+c2fubshared+ns0 stage+c2fubshared+ns0 mapvla+c2fubshared+ns0 \
+  task+c2fub05+ns0 stage+c2fub05+ns0 mapvla+c2fub05+ns0 task+c2fublast+ns0 stage+c2fublast+ns0 \
+  --markdown $B/select-shared/blend_30-39.md
+S45="base+ns0:universal+ub05+ns0 base+ns0:stage+c2fubshared+ns0 stage+c2fubshared+ns0:mapvla+c2fubshared+ns0
+  base+ns0:mapvla+c2fubshared+ns0 task+c2fub05+ns0:stage+c2fubshared+ns0 stage+c2fub05+ns0:stage+c2fubshared+ns0
+  mapvla+c2fub05+ns0:mapvla+c2fubshared+ns0 mapvla+gate+ns0:mapvla+c2fubshared+ns0"   # (its task arm is part-way)
+python scripts/pool_blocks.py $B/gated-45 --pairs $S45 --markdown $B/select-shared/ladder_45-49.md --json $B/select-shared/ladder_45-49.json
+python scripts/pool_blocks.py $B/gated-30 $B/gated-45 --pairs $S45 --markdown $B/select-shared/ladder_pooled.md \
+  --json $B/select-shared/ladder_pooled.json
+python scripts/blend_gap.py $B/gated-45 --variants mapvla+c2fubshared+ns0 mapvla+c2fub05+ns0 \
+  --per-task base+ns0 universal+ub05+ns0 task+c2fub05+ns0 stage+c2fubshared+ns0 mapvla+c2fubshared+ns0 \
+  stage+c2fub05+ns0 mapvla+c2fub05+ns0 stage+c2fublast+ns0 --markdown $B/select-shared/blend_45-49.md
+S="stage+c2fublast+ns0:stage+c2fublastsb+ns0 base+ns0:stage+c2fublastsb+ns0 task+c2fublast+ns0:stage+c2fublastsb+ns0
+  universal+ub05+ns0:stage+c2fublastsb+ns0 stage+c2fub05+ns0:stage+c2fublastsb+ns0 stage+gate+ns0:stage+c2fublastsb+ns0"
+python scripts/pool_blocks.py $B/gated-30 --pairs $S --markdown $B/select-last-sb/ladder_30-39.md --json $B/select-last-sb/ladder_30-39.json
+python scripts/blend_gap.py $B/gated-30 --variants mapvla+c2fublast+ns0 --per-task base+ns0 stage+c2fublastsb+ns0 \
+  stage+c2fublast+ns0 stage+gate+ns0 task+c2fublast+ns0 --markdown $B/select-last-sb/per_task_30-39.md
