@@ -255,6 +255,8 @@ def test_protocol_json_of_an_older_run_is_understood(tmp_path):
     del ident["placements"]
     (out / "protocol.json").write_text(json.dumps({**old, "identity": ident}))
     check(out=out)
+    with pytest.raises(EvaluationError, match="protocol.placements: stored 'suite', now 'sampled'"):
+        check(out=out, placements="sampled")
     with pytest.raises(EvaluationError, match="protocol.suite: stored 'libero_10', now 'libero_90'"):
         check_evaluation([BASE], Protocol(suite="libero_90", tasks=(5,)), out, init_states=COUNTS)
     assert protocol_identity(old["protocol"])["max_steps"] == 520

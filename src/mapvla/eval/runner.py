@@ -379,9 +379,10 @@ def _check_folder(out: Path, variants: Sequence[Variant], protocol: Protocol) ->
     now = protocol_identity(protocol)
     for k in IDENTITY_FIELDS:
         # a field added after a folder was written has the value every episode then ran with: its default
-        if stored_ident.get(k, getattr(Protocol, k)) != now[k]:
+        was = stored_ident.get(k, getattr(Protocol, k))
+        if was != now[k]:
             raise EvaluationError(
-                f"{out}: holds episodes of another protocol (protocol.{k}: stored {stored_ident.get(k)!r}, "
+                f"{out}: holds episodes of another protocol (protocol.{k}: stored {was!r}, "
                 f"now {now[k]!r}); use the stored value to resume, or evaluate into another folder"
             )
     stored_variants = {v["name"]: v for v in stored.get("variants", [])}
