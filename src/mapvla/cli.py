@@ -236,6 +236,8 @@ def _scale_mismatch_note(library: str | None, modes: list, scale: float) -> str 
 def _screen_overlap_note(library: str | None, modes: list, protocol) -> str | None:
     """A one-line note when a gated library (``mapvla gate-prompts``) is evaluated on init states its gate was
     screened on: there its prompts were chosen by these very episodes' outcomes, so the run is not held out."""
+    from mapvla.eval.runner import placements_noun
+
     manifest, settings = _noted_library(library, modes)
     if settings is None:
         return None
@@ -252,8 +254,8 @@ def _screen_overlap_note(library: str | None, modes: list, protocol) -> str | No
     if not both or not seeds & set(protocol.seeds):
         return None
     return (
-        f"note: {manifest}: prompts gated on {'sampled placements' if placements == 'sampled' else 'init states'} "
-        f"{both} (settings.gate.init_states), which this run also "
+        f"note: {manifest}: prompts gated on {placements_noun(placements)} {both} (settings.gate.init_states), "
+        "which this run also "
         "evaluates: those episodes are not held out"
     )
 
@@ -312,13 +314,14 @@ def cmd_evaluate(a: argparse.Namespace) -> None:
 
 
 def cmd_gate_prompts(a: argparse.Namespace) -> None:
+    from mapvla.eval.runner import placements_noun
     from mapvla.experiments.screen import gate_library, render_decisions
 
     gated, decisions, screen = gate_library(a.library, a.screen, a.out, a.min_deficit, command=a.command_line)
     print(render_decisions(gated, decisions, screen))
     g = gated.settings["gate"]
     replaced = sum(not d.kept for d in decisions)
-    noun = "sampled placements" if g.get("placements", "suite") == "sampled" else "init states"
+    noun = placements_noun(g.get("placements", "suite"))
     print(
         f"gated library: {a.out} ({replaced} of {len(decisions)} prompts replaced; screen: {noun} "
         f"{g['init_states'][0]}..{g['init_states'][-1]}, seeds {g['seeds']}, {g['episodes_per_arm']} episodes per arm; "

@@ -48,6 +48,7 @@ __all__ = [
     "check_evaluation",
     "evaluate",
     "placement_seed",
+    "placements_noun",
     "plan_units",
     "protocol_identity",
     "read_episodes",
@@ -74,6 +75,11 @@ def placement_seed(task: int, trial: int) -> int:
     It does not depend on the evaluation seed: every seed, and every variant, of one trial starts from the
     same placement (the seed then changes the policy's noise only)."""
     return int(np.random.SeedSequence([*_PLACEMENT_KEY, int(task), int(trial)]).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+def placements_noun(placements: str) -> str:
+    """What the trial ids of a protocol with ``placements`` name, for messages."""
+    return "sampled placements" if placements == "sampled" else "init states"
 
 
 class EvaluationError(InputError):
@@ -124,9 +130,14 @@ class Protocol:
             return [int(i) for i in self.init_states]
         return list(range(self.first_trial, self.first_trial + self.trials))
 
+    def start_seed(self, task: int, trial: int) -> int | None:
+        """The environment seed that draws trial ``trial`` of ``task`` (sampled placements), or None (the trial
+        is the suite's init state ``trial``)."""
+        return placement_seed(task, trial) if self.placements == "sampled" else None
+
     def describe(self) -> str:
         ids = self.trial_ids()
-        noun = "sampled placements" if self.placements == "sampled" else "init states"
+        noun = placements_noun(self.placements)
         which = f"{noun} {ids}" if self.init_states else (f"{noun} {ids[0]}..{ids[-1]}" if ids else f"no {noun}")
         return (
             f"{self.suite}, tasks {list(self.tasks)}, {len(ids)} trials per task and seed ({which}), "
@@ -592,7 +603,7 @@ class EvalWorker:
             task=(unit.task if v.server is not None else env.identity) if needs_task else None,
             init_state=unit.trial,
             seed=unit.seed,
-            placement_seed=placement_seed(unit.task, unit.trial) if p.placements == "sampled" else None,
+            placement_seed=p.start_seed(unit.task, unit.trial),
             replan=p.replan,
             max_steps=p.max_steps,
         )

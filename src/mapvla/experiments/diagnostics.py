@@ -77,7 +77,6 @@ def record_videos(policy_ck, library_dir, protocol, out_dir, count: int = 2, max
     from mapvla.data.lerobot import encode_video
     from mapvla.envs.libero.env import LiberoConfig, LiberoEnv
     from mapvla.eval.rollout import run_episode
-    from mapvla.eval.runner import placement_seed
     from mapvla.online.augmented import AugmentConfig, MemoryAugmentedPolicy
     from mapvla.policies import load_policy
 
@@ -102,7 +101,7 @@ def record_videos(policy_ck, library_dir, protocol, out_dir, count: int = 2, max
                     task=task,
                     init_state=trial,
                     seed=protocol.seeds[0],
-                    placement_seed=placement_seed(task, trial) if protocol.placements == "sampled" else None,
+                    placement_seed=protocol.start_seed(task, trial),
                     replan=protocol.replan,
                     video=frames,
                 )
